@@ -1,0 +1,909 @@
+"""The continual trainer: tasks in sequence, a replay buffer per task boundary, evaluation after each task.
+
+Per task ``n`` of the training order:
+
+1. build the replay buffer with the configured sampler; mining samplers mine Memory Anchors with the
+   policy *as it stands before task n* (pi^{n-1});
+2. train ``steps_per_task`` updates on batches mixing the current task and the buffer, with a fresh
+   optimizer and a per-task cosine schedule with warm-up (Appendix B.2), through LeRobot's
+   ``update_policy``;
+3. save a normal LeRobot checkpoint (``lerobot-eval --policy.path=.../pretrained_model`` loads it);
+4. evaluate every task seen so far in the LeRobot env and fill the success and held-out loss matrices.
+
+Resume: progress lives in ``<output_dir>/continual/state.json`` (atomic writes) and in each
+checkpoint's ``training_state/continual_state.json``. Finished tasks and finished evaluations are never
+redone; a task interrupted mid-way restarts from its last checkpoint with the same buffer (read back
+from its manifest), the same batch sequence (a pure function of (seed, task, batch)) and the RNG state
+LeRobot saved with the checkpoint. Every task starts from an RNG reseeded with (seed, task), and
+evaluation/mining run in forked RNG contexts, so where a run was interrupted does not matter.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_anchors.config import ContinualConfigError, validate_tasks_against_dataset
+from lerobot_anchors.utils import atomic_write_json, read_json, slugify
+
+logger = logging.getLogger(__name__)
+
+CONTINUAL_DIR = "continual"
+STATE_FILE = "state.json"
+CKPT_STATE_FILE = "continual_state.json"
+# Test hook: ``LEROBOT_ANCHORS_CRASH_AT=task_end:<n>`` or ``step:<global step>`` kills the process
+# (os._exit, no cleanup) right after that point's checkpoint is written, like a real crash.
+CRASH_ENV = "LEROBOT_ANCHORS_CRASH_AT"
+
+
+def _maybe_crash(kind: str, value: int) -> None:
+    spec = os.environ.get(CRASH_ENV, "")
+    if spec and spec == f"{kind}:{value}":
+        logging.getLogger(__name__).warning("%s=%s: simulating a crash", CRASH_ENV, spec)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(17)
+
+
+def _task_seed(seed: int, task_pos: int, purpose: int) -> int:
+    return int(np.random.default_rng([seed, task_pos, purpose]).integers(0, 2**31 - 1))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Sources and task frames
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Source:
+    repo_id: str
+    root: Path | None
+    meta: Any  # LeRobotDatasetMetadata
+    frame_offset: int
+    episode_offset: int
+
+
+@dataclasses.dataclass
+class TaskFrames:
+    """Global frame indices of one task (training frames usable as batch anchors, held-out frames)."""
+
+    name: str
+    source: int
+    train: np.ndarray
+    train_all: np.ndarray  # every training frame, including the last ones of each episode
+    heldout: np.ndarray
+    episodes: np.ndarray  # global episode id per ``train`` frame
+    num_episodes: int
+
+
+def _parse_source(entry: str) -> tuple[str, Path | None]:
+    if "@" in entry:
+        repo_id, root = entry.split("@", 1)
+        return repo_id, Path(root)
+    return entry, None
+
+
+def load_sources(cfg) -> list[Source]:
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from lerobot_anchors.data.tasks import check_same_features
+
+    entries = [(cfg.dataset.repo_id, Path(cfg.dataset.root) if cfg.dataset.root else None)]
+    entries += [_parse_source(e) for e in cfg.continual.datasets]
+    sources: list[Source] = []
+    frame_offset = episode_offset = 0
+    for repo_id, root in entries:
+        try:
+            meta = LeRobotDatasetMetadata(repo_id, root=root, revision=cfg.dataset.revision)
+        except Exception as e:  # noqa: BLE001 - re-raised with the flag to fix
+            raise ContinualConfigError(
+                f"Could not read dataset '{repo_id}' (root={root}): {e}. Check --dataset.repo_id/--dataset.root "
+                "or the --continual.datasets entries (repo_id@root)."
+            ) from e
+        sources.append(Source(repo_id, root, meta, frame_offset, episode_offset))
+        frame_offset += meta.total_frames
+        episode_offset += meta.total_episodes
+    if len(sources) > 1:
+        check_same_features({f"{s.repo_id}": s.meta for s in sources})
+    return sources
+
+
+def resolve_tasks(cfg, sources: list[Source]) -> tuple[list[str], dict[str, int]]:
+    """The training order and, for each task, which source holds it."""
+    from lerobot_anchors.data.tasks import task_order
+
+    where: dict[str, int] = {}
+    for pos, s in enumerate(sources):
+        for task in s.meta.tasks.index:
+            if task in where:
+                raise ContinualConfigError(
+                    f"Task '{task}' is in both '{sources[where[task]].repo_id}' and '{s.repo_id}'; task strings "
+                    "must be unique across --dataset.repo_id and --continual.datasets."
+                )
+            where[task] = pos
+    tasks = list(cfg.continual.tasks) or list(where)
+    validate_tasks_against_dataset(tasks, list(where), ", ".join(s.repo_id for s in sources))
+    return task_order(tasks, cfg.continual.order_seed), where
+
+
+def build_task_frames(
+    tasks: list[str], where: dict[str, int], sources: list[Source], heldout: int, drop_last: int
+) -> dict[str, TaskFrames]:
+    from lerobot_anchors.data.tasks import split_by_task
+
+    out: dict[str, TaskFrames] = {}
+    for pos, s in enumerate(sources):
+        mine = [t for t in tasks if where[t] == pos]
+        if not mine:
+            continue
+        split = split_by_task(s.meta, mine, heldout)
+        ep_from = np.asarray(s.meta.episodes["dataset_from_index"], dtype=np.int64)
+        ep_to = np.asarray(s.meta.episodes["dataset_to_index"], dtype=np.int64)
+        for t in mine:
+            eps = np.asarray(split.train_episodes(t), dtype=np.int64)
+            frames, frame_eps, all_frames = [], [], []
+            for e in eps:
+                lo, hi = int(ep_from[e]), int(ep_to[e])
+                all_frames.append(np.arange(lo, hi))
+                keep = np.arange(lo, max(lo + 1, hi - drop_last))
+                frames.append(keep)
+                frame_eps.append(np.full(len(keep), e))
+            out[t] = TaskFrames(
+                name=t,
+                source=pos,
+                train=np.concatenate(frames) + s.frame_offset,
+                train_all=np.concatenate(all_frames) + s.frame_offset,
+                heldout=np.asarray(split.heldout_frames(t), dtype=np.int64) + s.frame_offset,
+                episodes=np.concatenate(frame_eps) + s.episode_offset,
+                num_episodes=len(eps),
+            )
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Progress state
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class RunState:
+    """What has been finished. Written atomically after every finished piece of work."""
+
+    tasks: list[str]
+    trained: list[bool]
+    evaluated: list[bool]
+    success: list[list[float | None]]
+    loss: list[list[float | None]]
+    global_step: int = 0
+
+    @classmethod
+    def fresh(cls, tasks: list[str]) -> RunState:
+        n = len(tasks)
+        return cls(
+            tasks=list(tasks),
+            trained=[False] * n,
+            evaluated=[False] * n,
+            success=[[None] * n for _ in range(n)],
+            loss=[[None] * n for _ in range(n)],
+        )
+
+    def save(self, path: Path) -> None:
+        atomic_write_json(path, dataclasses.asdict(self))
+
+    @classmethod
+    def load(cls, path: Path) -> RunState:
+        return cls(**read_json(path))
+
+    def matrix(self, which: str) -> np.ndarray:
+        rows = getattr(self, which)
+        return np.array([[np.nan if v is None else v for v in row] for row in rows], dtype=float)
+
+
+# ----------------------------------------------------------------------------------------------------
+# The run
+# ----------------------------------------------------------------------------------------------------
+
+
+def _make_accelerator(cfg):
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    return Accelerator(
+        step_scheduler_with_optimizer=False,
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
+        cpu=cfg.policy.device == "cpu",
+    )
+
+
+def _inject_resume_config_path(cfg) -> None:
+    """``--resume=true --output_dir=D`` without ``--config_path``: resume from ``D/checkpoints/last``."""
+    from lerobot.configs import parser
+
+    if not cfg.resume or parser.parse_arg("config_path"):
+        return
+    if cfg.output_dir is None:
+        raise ContinualConfigError("--resume=true needs --output_dir=<the run's directory> (or --config_path).")
+    last = Path(cfg.output_dir) / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    if last.is_file():
+        sys.argv.append(f"--config_path={last}")
+
+
+class ContinualRun:
+    def __init__(self, cfg, accelerator=None):
+        from lerobot.utils.utils import init_logging
+
+        self.cfg = cfg
+        cc = cfg.continual
+        cc.validate()  # values first: fail before touching any data
+        had_checkpoint = False
+        if cfg.resume:
+            _inject_resume_config_path(cfg)
+            had_checkpoint = True
+        if cfg.resume and cfg.output_dir and not (Path(cfg.output_dir) / "checkpoints" / "last").exists():
+            # Killed before the first checkpoint: nothing to resume but the state file.
+            had_checkpoint = False
+        if cfg.resume and not had_checkpoint:
+            cfg.resume = False  # LeRobot's validate would insist on a checkpoint
+            self._resume_without_checkpoint = True
+        else:
+            self._resume_without_checkpoint = False
+        if self._resume_without_checkpoint and cfg.output_dir and Path(cfg.output_dir).exists():
+            # validate() refuses an existing output dir when resume is False; move it aside briefly.
+            self._existing_output = Path(cfg.output_dir)
+        else:
+            self._existing_output = None
+        if self._existing_output is not None:
+            tmp = self._existing_output.with_name(self._existing_output.name + ".resume-tmp")
+            self._existing_output.rename(tmp)
+            try:
+                cfg.validate()
+            finally:
+                tmp.rename(self._existing_output)
+        else:
+            cfg.validate()
+        if cfg.optimizer is None and cfg.use_policy_training_preset:
+            cfg.optimizer = cfg.trainable_config.get_optimizer_preset()
+            cfg.scheduler = cfg.trainable_config.get_scheduler_preset()
+        if cfg.env is None and cc.eval.enable:
+            raise ContinualConfigError(
+                "--continual.eval.enable=true (the default) needs an env to evaluate in: pass --env.type=... "
+                "(e.g. fetch_goals) or --continual.eval.enable=false."
+            )
+
+        self.sources = load_sources(cfg)
+        self.order, self.where = resolve_tasks(cfg, self.sources)
+        self.accelerator = accelerator or _make_accelerator(cfg)
+        init_logging(accelerator=self.accelerator)
+        self.is_main = self.accelerator.is_main_process
+        self.out = Path(cfg.output_dir)
+        self.cdir = self.out / CONTINUAL_DIR
+        self.seed = cfg.seed if cfg.seed is not None else 0
+        self.n_tasks = len(self.order)
+        self.steps_per_task = self._steps_per_task_placeholder()
+
+    def _steps_per_task_placeholder(self) -> int:
+        return self.cfg.continual.steps_per_task
+
+    # -- set-up -------------------------------------------------------------------------------------
+
+    def setup(self) -> None:
+        from lerobot.datasets import LeRobotDataset
+        from lerobot.datasets.factory import resolve_delta_timestamps
+        from lerobot.policies import make_policy, make_pre_post_processors
+
+        cfg, cc = self.cfg, self.cfg.continual
+        meta0 = self.sources[0].meta
+        drop_last = getattr(cfg.policy, "drop_n_last_frames", 0) or 0
+        self.frames = build_task_frames(self.order, self.where, self.sources, cc.heldout_episodes, drop_last)
+        if cc.epochs_per_task is not None:
+            # Same number of updates for every task: the mean task size sets the epoch length.
+            mean_frames = np.mean([len(f.train_all) for f in self.frames.values()])
+            per_step = cfg.batch_size * self.accelerator.num_processes * (1 - cc.replay_share)
+            self.steps_per_task = max(1, math.ceil(cc.epochs_per_task * mean_frames / max(per_step, 1)))
+        cfg.steps = self.steps_per_task * self.n_tasks
+
+        # Env task mapping first: a mismatch must fail before any training.
+        self.env_tasks = None
+        if cc.eval.enable and self.is_main:
+            from lerobot_anchors.eval.rollout import discover_env_tasks, match_tasks_to_env
+
+            self.env_tasks = match_tasks_to_env(self.order, discover_env_tasks(cfg.env), cfg.env.type)
+
+        delta_ts = resolve_delta_timestamps(cfg.policy, meta0)
+        datasets = []
+        for s in self.sources:
+            datasets.append(
+                LeRobotDataset(
+                    s.repo_id,
+                    root=s.root,
+                    delta_timestamps=delta_ts,
+                    revision=cfg.dataset.revision,
+                    video_backend=cfg.dataset.video_backend or "pyav",
+                    tolerance_s=cfg.tolerance_s,
+                )
+            )
+        self.lerobot_datasets = datasets
+        self.camera_keys = list(meta0.camera_keys)
+        if cc.in_memory:
+            from lerobot_anchors.data.windows import ConcatWindowDataset
+
+            self.data = ConcatWindowDataset(datasets)
+        else:
+            self.data = torch.utils.data.ConcatDataset(datasets)
+
+        stats = meta0.stats
+        if len(self.sources) > 1:
+            from lerobot.datasets.compute_stats import aggregate_stats
+
+            stats = aggregate_stats([s.meta.stats for s in self.sources])
+        self.policy = make_policy(cfg=cfg.policy, ds_meta=meta0, rename_map=cfg.rename_map)
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            policy_cfg=cfg.policy, dataset_stats=stats
+        )
+        self.accelerator.wait_for_everyone()
+        self.policy = self.accelerator.prepare(self.policy)
+
+        self.state_path = self.cdir / STATE_FILE
+        if (self.cfg.resume or self._resume_without_checkpoint) and self.state_path.exists():
+            self.state = RunState.load(self.state_path)
+            if self.state.tasks != self.order:
+                raise ContinualConfigError(
+                    f"--resume: the run in {self.out} trained tasks {self.state.tasks}, but this command asks "
+                    f"for {self.order}; pass the same --continual.tasks / --continual.order_seed."
+                )
+        else:
+            self.state = RunState.fresh(self.order)
+        if self.is_main:
+            self.cdir.mkdir(parents=True, exist_ok=True)
+            atomic_write_json(self.cdir / "config.json", cfg.to_dict())
+            self.state.save(self.state_path)
+            logging.info(
+                "Continual run: %d tasks %s, sampler=%s, %d steps/task, output %s",
+                self.n_tasks, self.order, cc.sampler, self.steps_per_task, self.out,
+            )
+
+    # -- helpers ------------------------------------------------------------------------------------
+
+    def task_dir(self, n: int) -> Path:
+        return self.cdir / "tasks" / f"{n:02d}_{slugify(self.order[n])}"
+
+    @property
+    def unwrapped(self):
+        return self.accelerator.unwrap_model(self.policy)
+
+    def batch_from_indices(self, indices) -> dict:
+        if hasattr(self.data, "get_batch"):
+            batch = self.data.get_batch(list(indices))
+        else:
+            batch = torch.utils.data.default_collate([self.data[int(i)] for i in indices])
+        for key in self.camera_keys:
+            if key in batch and batch[key].dtype == torch.uint8:
+                batch[key] = batch[key].to(dtype=torch.float32) / 255.0
+        return self.preprocessor(batch)
+
+    def past_data(self, n: int):
+        from lerobot_anchors.samplers import PastData
+
+        idx, eps, tids = [], [], []
+        for j in range(n):
+            f = self.frames[self.order[j]]
+            idx.append(f.train)
+            eps.append(f.episodes)
+            tids.append(np.full(len(f.train), j))
+        return PastData(np.concatenate(idx), np.concatenate(eps), np.concatenate(tids))
+
+    # -- the buffer ---------------------------------------------------------------------------------
+
+    def build_buffer(self, n: int, previous):
+        """The replay manifest for task n (identical on every rank)."""
+        from lerobot_anchors.samplers import Budget, BufferManifest, build_manifest
+
+        cc = self.cfg.continual
+        path = self.task_dir(n) / "buffer_manifest.json"
+        if path.exists():
+            return BufferManifest.load(path)  # resume: the buffer pi^{n-1} built, not a new one
+        if n == 0 or not cc.uses_replay:
+            manifest = build_manifest(
+                "none", self.past_data(max(n, 1)) if n else _empty_past(), Budget(0, "frames"),
+                seed=self.seed, task_index=n,
+            )
+        elif cc.buffer.source:
+            manifest = self._manifest_from_source(n)
+        else:
+            past = self.past_data(n)
+            mining = None
+            if cc.needs_miner:
+                mining = self.mine(n, past)
+            manifest = build_manifest(
+                cc.sampler,
+                past,
+                Budget(cc.buffer.budget, cc.buffer.unit),
+                seed=self.seed,
+                task_index=n,
+                previous=previous,
+                mining=mining,
+                anchor_share=cc.miner.anchor_share,
+                removal_share=cc.miner.removal_share,
+                total_tasks=self.n_tasks,
+            )
+        if self.is_main:
+            manifest.save(path)
+            if cc.buffer.push_to_hub and len(manifest) > 0:
+                self._push_buffer(n, manifest)
+        self._record_rank_digest(n, manifest)
+        return manifest
+
+    def _record_rank_digest(self, n: int, manifest) -> None:
+        import hashlib
+
+        digest = hashlib.sha256(np.asarray(manifest.indices, dtype=np.int64).tobytes()).hexdigest()
+        atomic_write_json(
+            self.task_dir(n) / "ranks" / f"rank{self.accelerator.process_index}.json",
+            {"rank": self.accelerator.process_index, "n": len(manifest), "sha256": digest},
+        )
+
+    def _manifest_from_source(self, n: int):
+        from lerobot_anchors.data.export import load_buffer
+        from lerobot_anchors.samplers import BufferManifest
+
+        loaded = load_buffer(self.cfg.continual.buffer.source)
+        offsets = [s.frame_offset for s in self.sources]
+        indices = np.asarray(loaded.global_indices(offsets), dtype=np.int64)
+        past = self.past_data(n)
+        pos = {int(g): i for i, g in enumerate(past.indices)}
+        outside = [int(g) for g in indices if int(g) not in pos]
+        if outside:
+            raise ContinualConfigError(
+                f"--continual.buffer.source={self.cfg.continual.buffer.source}: {len(outside)} of its frames "
+                f"are not past training frames of task {n} ('{self.order[n]}'), e.g. {outside[:5]}; use a "
+                "buffer exported from a run with the same dataset and task order."
+            )
+        sel = np.array([pos[int(g)] for g in indices], dtype=np.int64)
+        return BufferManifest(
+            indices=indices,
+            reasons=np.asarray(loaded.reasons),
+            scores=np.asarray(loaded.scores, dtype=float),
+            episode_ids=past.episode_ids[sel],
+            task_ids=past.task_ids[sel],
+            sampler=f"source:{self.cfg.continual.buffer.source}",
+            seed=self.seed,
+            task_index=n,
+            budget={"value": float(len(indices)), "unit": "frames"},
+        )
+
+    def _push_buffer(self, n: int, manifest) -> None:
+        from lerobot_anchors.data.export import export_buffer, push_buffer
+
+        cc = self.cfg.continual
+        repo_id = f"{cc.buffer.push_repo_prefix}_task{n:02d}"
+        root = self.task_dir(n) / "buffer_dataset"
+        if not root.exists():
+            export_buffer(
+                self.lerobot_datasets, manifest.indices, reasons=manifest.reasons, scores=manifest.scores,
+                repo_id=repo_id, root=root, provenance=self._provenance(n),
+            )
+        push_buffer(root, repo_id)
+
+    def _provenance(self, n: int) -> dict:
+        import lerobot_anchors
+
+        return {
+            "sources": [{"repo_id": s.repo_id, "root": str(s.root) if s.root else None} for s in self.sources],
+            "task_index": n,
+            "task": self.order[n],
+            "sampler": self.cfg.continual.sampler,
+            "seed": self.seed,
+            "budget": dataclasses.asdict(self.cfg.continual.buffer),
+            "miner": dataclasses.asdict(self.cfg.continual.miner),
+            "policy_checkpoint": str(self.out / "checkpoints" / "last"),
+            "plugin_version": lerobot_anchors.__version__,
+        }
+
+    # -- mining -------------------------------------------------------------------------------------
+
+    def encode(self, indices: np.ndarray, *, level: float | None, seed: int) -> dict[str, np.ndarray]:
+        """Latents (and disagreement) for ``indices``, sharded over ranks and gathered (same everywhere)."""
+        from accelerate.utils import gather_object
+
+        from lerobot_anchors.adapters import make_adapter
+
+        adapter = make_adapter(self.unwrapped)
+        world, rank = self.accelerator.num_processes, self.accelerator.process_index
+        mine = np.arange(len(indices))[rank::world]
+        lat, dis = [], []
+        bs = self.cfg.continual.miner.batch_size
+        gen = torch.Generator(device=adapter.device)
+        for b, start in enumerate(range(0, len(mine), bs)):
+            pos = mine[start : start + bs]
+            batch = self.batch_from_indices(indices[pos])
+            lat.append(adapter.encode(batch).float().cpu().numpy())
+            if level is not None:
+                gen.manual_seed(_task_seed(seed, int(pos[0]), 7))
+                dis.append(adapter.action_disagreement(batch, level, generator=gen).float().cpu().numpy())
+        local = {
+            "pos": mine,
+            "lat": np.concatenate(lat) if lat else np.zeros((0, 0), np.float32),
+            "dis": np.concatenate(dis) if dis else np.zeros(0, np.float32),
+        }
+        parts = gather_object([local]) if world > 1 else [local]
+        order = np.concatenate([p["pos"] for p in parts])
+        latents = np.concatenate([p["lat"] for p in parts if len(p["pos"])])
+        out = {"latents": np.empty_like(latents)}
+        out["latents"][order] = latents
+        if level is not None:
+            d = np.concatenate([p["dis"] for p in parts if len(p["pos"])])
+            out["disagreement"] = np.empty_like(d)
+            out["disagreement"][order] = d
+        return out
+
+    def mine(self, n: int, past):
+        from lerobot.utils.random_utils import seeded_context
+
+        from lerobot_anchors.anchors import mine_anchors
+
+        cc = self.cfg.continual
+        mc = cc.miner
+        skip = cc.sampler == "anchor_no_disagreement"
+        t0 = time.perf_counter()
+        new = self.frames[self.order[n]].train
+        if mc.max_frames and len(new) > mc.max_frames:
+            rng = np.random.default_rng([self.seed, n, 11])
+            new = np.sort(rng.choice(new, mc.max_frames, replace=False))
+        with seeded_context(_task_seed(self.seed, n, 5)):
+            old_enc = self.encode(past.indices, level=None, seed=self.seed)
+            new_enc = self.encode(new, level=None if skip else mc.denoise_level, seed=self.seed + 1)
+            heldout = None
+            if not skip and mc.disagreement_threshold == "heldout":
+                ho = np.concatenate([self.frames[self.order[j]].heldout for j in range(n)])
+                heldout = self.encode(ho, level=mc.denoise_level, seed=self.seed + 2)["disagreement"]
+        result = mine_anchors(
+            old_enc["latents"],
+            new_enc["latents"],
+            None if skip else new_enc["disagreement"],
+            heldout_disagreement=heldout,
+            top_share=mc.disagreement_top_share,
+            skip_disagreement=skip,
+            k=mc.k,
+            reference_size=mc.reference_size,
+            seed=_task_seed(self.seed, n, 3),
+            progress=self.is_main,
+        )
+        if self.is_main:
+            self._write_mining_report(n, past, new, old_enc, new_enc, result, time.perf_counter() - t0)
+        return result
+
+    def _write_mining_report(self, n, past, new, old_enc, new_enc, result, seconds) -> None:
+        from lerobot_anchors.eval.plots import plot_latent_pca
+
+        tdir = self.task_dir(n)
+        top = result.anchor_indices[:50]
+        ep_index = {}
+        for s_pos, s in enumerate(self.sources):
+            ep_index[s_pos] = s
+        report = {
+            "task_index": n,
+            "task": self.order[n],
+            "sampler": self.cfg.continual.sampler,
+            "seconds": seconds,
+            "n_old": len(past.indices),
+            "n_new": len(new),
+            "summary": result.summary(),
+            "thresholds": result.thresholds,
+            "fallback": result.fallback,
+            "overlap_new_indices": np.asarray(new)[result.overlap_indices],
+            "disagreement_new_indices": np.asarray(new)[result.disagreement_indices],
+            "new_disagreement": new_enc.get("disagreement"),
+            "top_anchors": [
+                {
+                    "index": int(past.indices[i]),
+                    "episode": int(past.episode_ids[i]),
+                    "task": self.order[int(past.task_ids[i])],
+                    "score": float(result.scores[i]),
+                    "frame_index": int(self.data_frame_index(int(past.indices[i]))),
+                }
+                for i in top
+            ],
+        }
+        atomic_write_json(tdir / "mining_report.json", report)
+        try:
+            plot_latent_pca(
+                old_enc["latents"],
+                new_enc["latents"],
+                tdir / "latent_pca.png",
+                overlap_idx=result.overlap_indices,
+                disagreement_idx=result.disagreement_indices,
+                anchor_idx=result.anchor_indices[: max(1, len(result.anchor_indices) // 10)],
+                old_task_ids=past.task_ids,
+                seed=self.seed,
+            )
+        except Exception:  # noqa: BLE001 - a plot must never kill a training run
+            logger.exception("latent PCA plot failed for task %d", n)
+
+    def data_frame_index(self, global_index: int) -> int:
+        for s in reversed(self.sources):
+            if global_index >= s.frame_offset:
+                meta = s.meta
+                local = global_index - s.frame_offset
+                ep_from = np.asarray(meta.episodes["dataset_from_index"])
+                e = int(np.searchsorted(ep_from, local, side="right") - 1)
+                return local - int(ep_from[e])
+        return -1
+
+    # -- training -----------------------------------------------------------------------------------
+
+    def _optimizer_and_scheduler(self):
+        cfg = self.cfg
+        optimizer = cfg.optimizer.build(
+            self.unwrapped.get_optim_params() if cfg.use_policy_training_preset else self.policy.parameters()
+        )
+        scheduler = None
+        if cfg.scheduler is not None:
+            sched_cfg = cfg.scheduler
+            changes = {}
+            if hasattr(sched_cfg, "num_warmup_steps"):
+                changes["num_warmup_steps"] = math.ceil(cfg.continual.warmup_share * self.steps_per_task)
+            if hasattr(sched_cfg, "num_decay_steps"):
+                changes["num_decay_steps"] = self.steps_per_task
+            sched_cfg = dataclasses.replace(sched_cfg, **changes) if changes else sched_cfg
+            scheduler = sched_cfg.build(optimizer, self.steps_per_task)
+        return optimizer, scheduler
+
+    def train_task(self, n: int, manifest, resume_ckpt: Path | None, start_step: int) -> None:
+        from lerobot.common.train_utils import load_training_state
+        from lerobot.scripts.lerobot_train import update_policy
+        from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+        from lerobot.utils.random_utils import set_seed
+        from tqdm import tqdm
+
+        from lerobot_anchors.samplers import ReplayBatchSampler
+
+        cfg, cc = self.cfg, self.cfg.continual
+        acc = self.accelerator
+        optimizer, scheduler = self._optimizer_and_scheduler()
+        if resume_ckpt is not None:
+            start_step_ckpt, optimizer, scheduler = load_training_state(resume_ckpt, optimizer, scheduler)
+        else:
+            set_seed(_task_seed(self.seed, n, 1))
+        optimizer, scheduler = acc.prepare(optimizer, scheduler) if scheduler else (acc.prepare(optimizer), None)
+
+        frames = self.frames[self.order[n]]
+        world, rank = acc.num_processes, acc.process_index
+        sampler = ReplayBatchSampler(
+            frames.train,
+            np.asarray(manifest.indices, dtype=np.int64),
+            cfg.batch_size,
+            cc.replay_share,
+            seed=self.seed,
+            task_index=n,
+            num_batches=self.steps_per_task * world,
+            start_batch=start_step * world,
+        )
+        meters = {
+            "loss": AverageMeter("loss", ":.3f", reduction="mean"),
+            "grad_norm": AverageMeter("grdn", ":.3f"),
+            "lr": AverageMeter("lr", ":0.1e"),
+            "update_s": AverageMeter("updt_s", ":.3f", reduction="max"),
+            "dataloading_s": AverageMeter("data_s", ":.3f", reduction="max"),
+        }
+        tracker = MetricsTracker(
+            cfg.batch_size, len(frames.train_all), frames.num_episodes, meters,
+            initial_step=start_step, accelerator=acc,
+        )
+        step = start_step
+        bar = tqdm(total=self.steps_per_task, initial=start_step, desc=f"task {n} {self.order[n][:30]}",
+                   unit="step", disable=not self.is_main, leave=False)
+        self.policy.train()
+        it = iter(sampler)
+        for b, indices in enumerate(it):
+            if b % world != rank:
+                continue
+            t0 = time.perf_counter()
+            batch = self.batch_from_indices(indices)
+            tracker.dataloading_s = time.perf_counter() - t0
+            tracker, _ = update_policy(
+                tracker, self.policy, batch, optimizer, cfg.optimizer.grad_clip_norm,
+                accelerator=acc, lr_scheduler=scheduler,
+            )
+            step += 1
+            tracker.step()
+            bar.update(1)
+            if cfg.log_freq > 0 and step % cfg.log_freq == 0:
+                tracker.reduce_across_ranks()
+                if self.is_main:
+                    logging.info("task %d %s", n, tracker)
+                tracker.reset_averages()
+            if step < self.steps_per_task and cc.save_freq > 0 and step % cc.save_freq == 0:
+                self.save(n, step, optimizer, scheduler)
+                _maybe_crash("step", self.state.global_step + step)
+        bar.close()
+        self.save(n, self.steps_per_task, optimizer, scheduler)
+        self.state.global_step += self.steps_per_task
+        self.state.trained[n] = True
+        if self.is_main:
+            self.state.save(self.state_path)
+        acc.wait_for_everyone()
+
+    def save(self, n: int, step_in_task: int, optimizer, scheduler) -> None:
+        from lerobot.common.train_utils import get_step_checkpoint_dir, save_checkpoint, update_last_checkpoint
+
+        global_step = self.state.global_step + step_in_task
+        if self.is_main:
+            ckpt = get_step_checkpoint_dir(self.out, self.cfg.steps, global_step)
+            save_checkpoint(
+                checkpoint_dir=ckpt, step=global_step, cfg=self.cfg, policy=self.unwrapped,
+                optimizer=optimizer, scheduler=scheduler, preprocessor=self.preprocessor,
+                postprocessor=self.postprocessor, num_processes=self.accelerator.num_processes,
+                batch_size=self.cfg.batch_size,
+            )
+            atomic_write_json(
+                ckpt / "training_state" / CKPT_STATE_FILE,
+                {"task_index": n, "task": self.order[n], "step_in_task": step_in_task,
+                 "steps_per_task": self.steps_per_task, "global_step": global_step},
+            )
+            update_last_checkpoint(ckpt)
+        self.accelerator.wait_for_everyone()
+
+    # -- evaluation ---------------------------------------------------------------------------------
+
+    def evaluate(self, n: int) -> None:
+        cc = self.cfg.continual
+        seen = self.order if cc.eval.all_tasks else self.order[: n + 1]
+        if self.is_main:
+            results: dict[str, Any] = {"after_task": n, "task": self.order[n]}
+            if cc.eval.enable:
+                from lerobot_anchors.eval.rollout import evaluate_tasks
+
+                t0 = time.perf_counter()
+                succ = evaluate_tasks(
+                    self.unwrapped, self.cfg.env, self.cfg.policy, list(seen), self.env_tasks,
+                    preprocessor=self.preprocessor, postprocessor=self.postprocessor,
+                    n_episodes=cc.eval.n_episodes, batch_size=cc.eval.batch_size, seed=cc.eval.seed,
+                )
+                for task, r in succ.items():
+                    self.state.success[self.order.index(task)][n] = r["success"]
+                results["success"] = succ
+                results["eval_s"] = time.perf_counter() - t0
+                logging.info("after task %d: success %s", n,
+                             {t[:25]: round(r["success"], 3) for t, r in succ.items()})
+            if cc.eval.heldout_loss:
+                losses = self.heldout_losses(seen)
+                for task, v in losses.items():
+                    self.state.loss[self.order.index(task)][n] = v
+                results["heldout_loss"] = losses
+            atomic_write_json(self.task_dir(n) / "eval.json", results)
+            self.state.evaluated[n] = True
+            self.state.save(self.state_path)
+            self.write_results()
+        self.accelerator.wait_for_everyone()
+        if not self.is_main:
+            self.state = RunState.load(self.state_path)
+
+    def heldout_losses(self, tasks, max_frames: int = 512) -> dict[str, float]:
+        from lerobot.utils.random_utils import seeded_context
+
+        policy = self.unwrapped
+        was_training = policy.training
+        policy.eval()
+        out = {}
+        with seeded_context(_task_seed(self.seed, 0, 9)), torch.no_grad():
+            for task in tasks:
+                idx = self.frames[task].heldout[:max_frames]
+                if len(idx) == 0:
+                    continue
+                total, count = 0.0, 0
+                for start in range(0, len(idx), self.cfg.batch_size):
+                    chunk = idx[start : start + self.cfg.batch_size]
+                    loss, _ = policy.forward(self.batch_from_indices(chunk))
+                    total += float(loss) * len(chunk)
+                    count += len(chunk)
+                out[task] = total / count
+        policy.train(was_training)
+        return out
+
+    # -- results ------------------------------------------------------------------------------------
+
+    def write_results(self) -> None:
+        from lerobot_anchors.eval.metrics import all_metrics
+        from lerobot_anchors.eval.plots import plot_delta_histogram, plot_success_matrix, plot_task_curves
+
+        c = self.state.matrix("success")
+        done = sum(self.state.evaluated)
+        atomic_write_json(self.cdir / "success_matrix.json", {"tasks": self.order, "matrix": c})
+        atomic_write_json(self.cdir / "loss_matrix.json", {"tasks": self.order, "matrix": self.state.matrix("loss")})
+        if done == 0:
+            return
+        sub = c[:done, :done]
+        metrics = {"tasks_evaluated": done, "complete": done == self.n_tasks}
+        if self.cfg.continual.eval.enable and not np.isnan(np.diag(sub)).any():
+            metrics.update(all_metrics(sub, self.order[:done]))
+        atomic_write_json(self.cdir / "metrics.json", metrics)
+        plots = self.cdir / "plots"
+        try:
+            if self.cfg.continual.eval.enable:
+                plot_success_matrix(c, self.order, plots / "success_matrix.png",
+                                    title=f"{self.cfg.continual.sampler}: success c[i, j]")
+                plot_task_curves(c, self.order, plots / "task_curves.png")
+                if done > 1:
+                    plot_delta_histogram(sub, plots / "delta_histogram.png")
+        except Exception:  # noqa: BLE001
+            logger.exception("plotting failed")
+
+    # -- driver -------------------------------------------------------------------------------------
+
+    def resume_point(self) -> tuple[Path | None, int | None, int]:
+        """(checkpoint to load, task it belongs to, step within that task)."""
+        last = self.out / "checkpoints" / "last"
+        if not self.cfg.resume or not last.exists():
+            return None, None, 0
+        info = read_json(last / "training_state" / CKPT_STATE_FILE)
+        return last.resolve(), int(info["task_index"]), int(info["step_in_task"])
+
+    def run(self) -> dict:
+        self.setup()
+        ckpt, ckpt_task, ckpt_step = self.resume_point()
+        if ckpt is not None:
+            self._load_weights(ckpt)
+            # Global step = steps of the tasks before the checkpoint's task.
+            self.state.global_step = ckpt_task * self.steps_per_task + (
+                self.steps_per_task if self.state.trained[ckpt_task] else 0
+            )
+            if ckpt_step >= self.steps_per_task:
+                self.state.trained[ckpt_task] = True
+                self.state.global_step = (ckpt_task + 1) * self.steps_per_task
+        manifest = None
+        for n in range(self.n_tasks):
+            if self.state.trained[n] and self.state.evaluated[n]:
+                manifest = self._load_manifest(n)
+                continue
+            if not self.state.trained[n]:
+                manifest = self.build_buffer(n, manifest)
+                resume_here = ckpt is not None and ckpt_task == n and ckpt_step < self.steps_per_task
+                if resume_here:
+                    self.state.global_step = n * self.steps_per_task
+                self.train_task(n, manifest, ckpt if resume_here else None, ckpt_step if resume_here else 0)
+                _maybe_crash("task_end", n)
+            else:
+                manifest = self._load_manifest(n)
+            self.evaluate(n)
+            _maybe_crash("eval_end", n)
+        if self.is_main:
+            self.write_results()
+            logging.info("Continual run finished: %s", self.cdir)
+        self.accelerator.wait_for_everyone()
+        self.accelerator.end_training()
+        return read_json(self.cdir / "metrics.json") if (self.cdir / "metrics.json").exists() else {}
+
+    def _load_manifest(self, n: int):
+        from lerobot_anchors.samplers import BufferManifest
+
+        path = self.task_dir(n) / "buffer_manifest.json"
+        return BufferManifest.load(path) if path.exists() else None
+
+    def _load_weights(self, ckpt: Path) -> None:
+        from safetensors.torch import load_file
+
+        state = load_file(str(ckpt / "pretrained_model" / "model.safetensors"))
+        missing, unexpected = self.unwrapped.load_state_dict(state, strict=False)
+        if unexpected:
+            raise RuntimeError(f"checkpoint {ckpt} has unexpected weights {unexpected[:5]}")
+        logging.info("Resumed weights from %s", ckpt)
+
+
+def _empty_past():
+    from lerobot_anchors.samplers import PastData
+
+    z = np.zeros(0, dtype=np.int64)
+    return PastData(z, z, z)
+
+
+def run_continual(cfg, accelerator=None) -> dict:
+    return ContinualRun(cfg, accelerator).run()

@@ -1,0 +1,110 @@
+"""The plugin as users meet it: installed entry points, run in subprocesses."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+TINY_POLICY = [
+    "--policy.type=diffusion",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--policy.horizon=8",
+    "--policy.n_action_steps=4",
+    "--policy.drop_n_last_frames=3",
+    "--policy.down_dims=[16,32]",
+    "--policy.diffusion_step_embed_dim=16",
+    "--policy.num_inference_steps=5",
+]
+
+
+def run(cmd: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=timeout)
+
+
+def test_plugin_is_discovered_by_lerobot():
+    code = (
+        "import sys\n"
+        "from lerobot.utils.import_utils import register_third_party_plugins\n"
+        "from lerobot.envs.configs import EnvConfig\n"
+        "register_third_party_plugins()\n"
+        "print('lerobot_policy_anchors' in sys.modules, 'lerobot_anchors' in sys.modules)\n"
+        "print(sorted(EnvConfig.get_known_choices()))\n"
+    )
+    out = run([sys.executable, "-c", code])
+    assert out.returncode == 0, out.stderr
+    first, choices = out.stdout.strip().splitlines()[-2:]
+    assert first == "True True"
+    assert "fetch_goals" in choices and "metaworld_pairs" in choices
+
+
+def test_lerobot_train_help_lists_continual_flags():
+    out = run([str(BIN / "lerobot-train"), "--help"])
+    assert out.returncode == 0, out.stderr[-2000:]
+    for flag in ("--continual.sampler", "--continual.tasks", "--continual.buffer.budget",
+                 "--continual.buffer.unit", "--continual.replay_share", "--continual.miner.anchor_share",
+                 "--continual.eval.n_episodes", "--continual.steps_per_task"):
+        assert flag in out.stdout, flag
+
+
+def test_stock_lerobot_train_is_untouched(tiny_dataset, tmp_path):
+    repo_id, root = tiny_dataset
+    out_dir = tmp_path / "stock"
+    out = run([str(BIN / "lerobot-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+               *TINY_POLICY, "--steps=2", "--batch_size=4", "--num_workers=0", "--save_freq=2",
+               "--log_freq=1", f"--output_dir={out_dir}"])
+    assert out.returncode == 0, out.stderr[-3000:]
+    cfg_file = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
+    cfg = json.loads(cfg_file.read_text())
+    assert "continual" not in cfg
+    # ... and stock LeRobot's own config class can load it back (i.e. resume it).
+    code = (
+        "import lerobot.policies\n"
+        "from lerobot.configs.train import TrainPipelineConfig\n"
+        f"c = TrainPipelineConfig.from_pretrained({str(cfg_file)!r})\n"
+        "print(type(c).__name__, c.steps)\n"
+    )
+    back = run([sys.executable, "-c", code])
+    assert back.returncode == 0, back.stderr[-2000:]
+    assert back.stdout.strip().splitlines()[-1] == "TrainPipelineConfig 2"
+
+
+BAD = [
+    (["--continual.sampler=bogus"], "--continual.sampler='bogus'", "anchor"),
+    (["--continual.sampler=anchor", "--continual.replay_share=1.5"], "--continual.replay_share=1.5", "(0, 1]"),
+    (["--continual.sampler=anchor", "--continual.replay_share=0"], "--continual.replay_share=0", "(0, 1]"),
+    (["--continual.sampler=random", "--continual.buffer.budget=-3"], "--continual.buffer.budget=-3", ">= 0"),
+    (["--continual.sampler=random", "--continual.tasks=[]"], "--continual.tasks is empty", "task strings"),
+    (["--continual.sampler=random", "--continual.tasks=[reach the left target,fly to the moon]"],
+     "fly to the moon", "reach the right target"),
+]
+
+
+@pytest.mark.parametrize("flags,needle,allowed", BAD, ids=[b[1][:30] for b in BAD])
+def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle, allowed):
+    repo_id, root = tiny_dataset
+    base_tasks = [] if any(f.startswith("--continual.tasks") for f in flags) else [
+        "--continual.tasks=[reach the left target,reach the right target]"]
+    out = run([str(BIN / "lerobot-continual-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+               *TINY_POLICY, *flags, *base_tasks, "--continual.eval.enable=false",
+               f"--output_dir={tmp_path / 'bad'}"])
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert needle in out.stderr and allowed in out.stderr, out.stderr[-2000:]
+    assert not (tmp_path / "bad" / "checkpoints").exists()  # refused before any training
+
+
+def test_lerobot_train_routes_continual_flags(tiny_dataset, tmp_path):
+    """``lerobot-train --continual.sampler=...`` reaches the continual trainer (here: its validation)."""
+    repo_id, root = tiny_dataset
+    out = run([str(BIN / "lerobot-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
+               *TINY_POLICY, "--continual.sampler=nonsense", "--continual.tasks=[reach the left target]",
+               f"--output_dir={tmp_path / 'x'}"])
+    assert out.returncode == 2
+    assert "--continual.sampler='nonsense'" in out.stderr
