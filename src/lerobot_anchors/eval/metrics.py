@@ -1,0 +1,419 @@
+"""Continual-learning metrics as small pure functions (numpy only).
+
+The spec is the paper's Appendix B.4 ("Continual Learning Metrics Details") and B.5 ("Memory Anchor
+Concentration Metric Details").
+
+Conventions
+-----------
+``c`` is an ``(N, N)`` *success matrix*: ``c[i, j]`` is the success rate (a fraction in ``[0, 1]``) on the
+task at training-order position ``i`` after the policy has been trained up to (and including) task ``j``.
+Indices are 0-based here; the paper writes them 1-based (``c_{i,k}``, ``i = 1..N``). Entries below the
+diagonal (``j < i``) are zero-shot evaluations of tasks not yet trained: no metric uses them and they may be
+NaN. Entries on and above the diagonal should be evaluated; a NaN there propagates to the per-task value
+(and hence to the average) rather than being silently skipped, so a missing evaluation is visible. To
+score a run that is still in progress, slice the matrix to the tasks trained so far (``c[:k + 1, :k + 1]``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "all_metrics",
+    "anchor_concentration",
+    "auc",
+    "auc_per_task",
+    "delta_pairs",
+    "fwt",
+    "fwt_per_task",
+    "mean_sem",
+    "nbt",
+    "nbt_per_task",
+    "pairwise_delta",
+    "summarize_runs",
+    "task_conflict_nbt",
+    "top_conflict_pairs",
+]
+
+
+# --------------------------------------------------------------------------------------------------------
+# validation helpers
+# --------------------------------------------------------------------------------------------------------
+def _as_success_matrix(c: Any, name: str = "c") -> np.ndarray:
+    """Return ``c`` as a float64 square matrix, or raise a ValueError that says how to fix it.
+
+    Values must be fractions: LeRobot's ``eval_policy_all`` reports ``pc_success`` in percent, and feeding
+    percentages here would silently scale every metric by 100.
+    """
+    try:
+        arr = np.asarray(c, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"`{name}` must be a numeric (N, N) success matrix; got {type(c).__name__}") from exc
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise ValueError(
+            f"`{name}` must be a square (N, N) success matrix (rows = task evaluated, columns = after "
+            f"training task j); got shape {arr.shape}"
+        )
+    if arr.shape[0] == 0:
+        raise ValueError(f"`{name}` must hold at least one task; got shape {arr.shape}")
+    finite = arr[np.isfinite(arr)]
+    if np.isinf(arr).any():
+        raise ValueError(f"`{name}` contains +/-inf; use NaN for entries that were not evaluated")
+    if finite.size and (finite.min() < 0.0 or finite.max() > 1.0):
+        raise ValueError(
+            f"`{name}` values must be success fractions in [0, 1] (got range [{finite.min():g}, "
+            f"{finite.max():g}]); if these are LeRobot `pc_success` percentages, divide by 100"
+        )
+    return arr
+
+
+def _check_names(task_names: Sequence[str], n: int, name: str = "task_names") -> list[str]:
+    """Check that there is exactly one distinct name per row of the success matrix."""
+    if isinstance(task_names, str):
+        raise ValueError(f"`{name}` must be a sequence of task names, not a single string")
+    names = [str(t) for t in task_names]
+    if len(names) != n:
+        raise ValueError(
+            f"`{name}` has {len(names)} entries but the success matrix has {n} tasks; pass one name per "
+            "row, in training order"
+        )
+    if len(set(names)) != len(names):
+        raise ValueError(f"`{name}` must not contain duplicates; got {names}")
+    return names
+
+
+# --------------------------------------------------------------------------------------------------------
+# FWT / NBT / AUC
+# --------------------------------------------------------------------------------------------------------
+def fwt_per_task(c: Any) -> np.ndarray:
+    """Forward transfer of each task: ``FWT_i = c_{i,i}`` (paper B.4), shape ``(N,)``.
+
+    It measures plasticity: how well each task is learnt right after training on it.
+    """
+    arr = _as_success_matrix(c)
+    return np.diag(arr).copy()
+
+
+def fwt(c: Any) -> float:
+    """Average forward transfer, ``FWT = 1/N sum_i c_{i,i}`` (paper B.4)."""
+    return float(np.mean(fwt_per_task(c)))
+
+
+def nbt_per_task(c: Any) -> np.ndarray:
+    """Negative backward transfer of each task but the last, shape ``(N - 1,)`` (paper B.4).
+
+    ``NBT_i = 1/(N - i) sum_{j = i+1}^{N} (c_{i,i} - c_{i,j})`` for ``i < N`` (1-based), i.e. in 0-based
+    code the mean of ``c[i, i] - c[i, j]`` over the later tasks ``j > i``. The last task has no later task
+    to be forgotten by, so it has no NBT and is excluded (rather than counted as 0, which would dilute the
+    average). Higher means more forgetting; negative values are positive backward transfer.
+    """
+    arr = _as_success_matrix(c)
+    n = arr.shape[0]
+    out = np.empty(max(n - 1, 0), dtype=np.float64)
+    for i in range(n - 1):
+        out[i] = np.mean(arr[i, i] - arr[i, i + 1 :])
+    return out
+
+
+def nbt(c: Any) -> float:
+    """Average negative backward transfer over tasks ``i < N``: ``NBT = 1/(N-1) sum_{i<N} NBT_i`` (B.4).
+
+    The paper's main forgetting metric (higher = worse). NaN for a single-task matrix, where nothing can be
+    forgotten yet.
+    """
+    per_task = nbt_per_task(c)
+    return float(np.mean(per_task)) if per_task.size else float("nan")
+
+
+def auc_per_task(c: Any) -> np.ndarray:
+    """Normalised area under each task's success curve from the moment it is trained, shape ``(N,)``.
+
+    Implemented as LIBERO's definition (Liu et al. 2023), which the paper cites: the mean of
+    ``c[i, i:]``, i.e. ``AUC_i = 1/(N - i + 1) sum_{j=i}^{N} c_{i,j}`` in 1-based terms, which ranges in
+    ``[0, 1]`` and is defined for every task including the last (``AUC_N = c_{N,N}``).
+
+    Discrepancy with the paper: Appendix B.4 writes ``AUC_i = 1/(N - i) sum_{j=i}^{N} c_{i,j}``. That sum
+    has ``N - i + 1`` terms, so the paper's normaliser would exceed 1 for a perfect task and is undefined
+    (division by zero) for ``i = N``; it contradicts the same paragraph's "ranging from 0 to 1". We follow
+    LIBERO's normalisation by the number of terms and include the last task.
+    """
+    arr = _as_success_matrix(c)
+    n = arr.shape[0]
+    return np.array([np.mean(arr[i, i:]) for i in range(n)], dtype=np.float64)
+
+
+def auc(c: Any) -> float:
+    """Average AUC over all ``N`` tasks (LIBERO normalisation; see :func:`auc_per_task`)."""
+    return float(np.mean(auc_per_task(c)))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Task-task interactions (Delta_{i,j}) and the NBT on task conflict
+# --------------------------------------------------------------------------------------------------------
+def pairwise_delta(c: Any) -> np.ndarray:
+    """Task-task interactions ``Delta_{i,j} = c_{i,j-1} - c_{i,j}`` for ``j > i`` (paper B.4), ``(N, N)``.
+
+    ``Delta[i, j] > 0`` means training task ``j`` made task ``i`` worse. Entries with ``j <= i`` are NaN:
+    there are ``N(N-1)/2`` interactions per sequence. Unlike ``NBT_i``, which uses ``c_{i,i}`` as the
+    reference, each delta measures one step, so a later recovery shows as a negative delta instead of hiding
+    an earlier conflict.
+    """
+    arr = _as_success_matrix(c)
+    n = arr.shape[0]
+    delta = np.full((n, n), np.nan, dtype=np.float64)
+    for i in range(n):
+        for j in range(i + 1, n):
+            delta[i, j] = arr[i, j - 1] - arr[i, j]
+    return delta
+
+
+def delta_pairs(c: Any, task_names: Sequence[str]) -> list[tuple[str, str, float]]:
+    """All interactions of a run as ``(old_task_name, new_task_name, Delta)``, ordered by ``(i, j)``.
+
+    Named by task rather than position because the conflict analysis pools runs with different orders.
+    """
+    delta = pairwise_delta(c)
+    names = _check_names(task_names, delta.shape[0])
+    n = len(names)
+    return [(names[i], names[j], float(delta[i, j])) for i in range(n) for j in range(i + 1, n)]
+
+
+def top_conflict_pairs(
+    reference_matrices: Sequence[tuple[Any, Sequence[str]]], n: int = 6
+) -> list[tuple[str, str]]:
+    """The ``n`` most conflicting ``(old_task, new_task)`` name pairs across base-ER runs (paper B.4).
+
+    The paper computes ``Delta_{i,j}`` on base ER (RandER) runs over three task orders and keeps the top
+    ``n = 6`` tuples. A pair ``(a, b)`` occurs in a run only if ``a`` is trained before ``b``; its score is
+    the mean ``Delta`` over the runs where it occurs and was evaluated (NaN deltas are skipped). Ties are
+    broken by name so the selection is deterministic.
+
+    Args:
+        reference_matrices: ``[(c, task_order), ...]``, one per reference run; ``task_order`` names the
+            tasks of ``c``'s rows in training order.
+        n: how many pairs to return (fewer if fewer pairs exist).
+    """
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"`n` must be a positive int (the paper uses 6); got {n!r}")
+    if len(reference_matrices) == 0:
+        raise ValueError("`reference_matrices` is empty; pass [(success_matrix, task_order), ...] of ER runs")
+    sums: dict[tuple[str, str], float] = {}
+    counts: dict[tuple[str, str], int] = {}
+    for k, item in enumerate(reference_matrices):
+        if not isinstance(item, (tuple, list)) or len(item) != 2:
+            raise ValueError(f"`reference_matrices[{k}]` must be a (success_matrix, task_order) pair")
+        c, order = item
+        for old, new, d in delta_pairs(c, order):
+            if math.isnan(d):
+                continue
+            sums[(old, new)] = sums.get((old, new), 0.0) + d
+            counts[(old, new)] = counts.get((old, new), 0) + 1
+    means = {pair: sums[pair] / counts[pair] for pair in sums}
+    ranked = sorted(means, key=lambda pair: (-means[pair], pair))
+    if len(ranked) < n:
+        logger.warning(
+            "only %d evaluated task pairs exist; returning all of them instead of %d", len(ranked), n
+        )
+    return ranked[: int(n)]
+
+
+def task_conflict_nbt(c: Any, task_order: Sequence[str], pairs: Sequence[tuple[str, str]]) -> float:
+    """NBT on task conflict: the mean ``Delta`` over the given conflict pairs that occur in this run (B.4).
+
+    ``pairs`` come from :func:`top_conflict_pairs` on base-ER runs and are matched by task *name*, since
+    orders differ between runs; a pair whose old task is trained after its new task in this run does not
+    occur and is skipped. Returns NaN (and logs a warning) when none of the pairs occurs.
+    """
+    delta = pairwise_delta(c)
+    names = _check_names(task_order, delta.shape[0], "task_order")
+    pos = {name: k for k, name in enumerate(names)}
+    values: list[float] = []
+    for k, pair in enumerate(pairs):
+        if not isinstance(pair, (tuple, list)) or len(pair) != 2:
+            raise ValueError(f"`pairs[{k}]` must be an (old_task_name, new_task_name) pair; got {pair!r}")
+        old, new = str(pair[0]), str(pair[1])
+        if old in pos and new in pos and pos[old] < pos[new]:
+            values.append(float(delta[pos[old], pos[new]]))
+    if not values:
+        logger.warning("none of the %d conflict pairs occurs in task order %s", len(pairs), names)
+        return float("nan")
+    return float(np.mean(values))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Memory Anchor Concentration (paper B.5)
+# --------------------------------------------------------------------------------------------------------
+def anchor_concentration(
+    buffer_indices: Any,
+    past_indices: Any,
+    past_scores: Any,
+    *,
+    sample_counts: Any = None,
+    top_anchor_share: float = 0.1,
+    most_sampled_share: float = 0.4,
+    higher_is_anchor: bool = False,
+) -> float:
+    """Memory Anchor Concentration: share of the top anchors in the most-sampled part of a buffer (B.5).
+
+    Definition used here: let ``A`` be the ``floor(top_anchor_share * P)`` past frames (at least one) with
+    the best mining score among the ``P`` past frames (ties broken by position in ``past_indices``), and ``S`` the ``ceil(most_sampled_share * M)`` buffer items
+    sampled most often during training (ties broken by buffer order). The metric is ``|S in A| / |S|``,
+    counting each buffer item (duplicates included).
+
+    Without ``sample_counts`` the whole buffer is used as ``S``. The paper notes that the 40 % cut only
+    matters for MIR: the other methods sample their buffer uniformly, so in expectation the most-sampled
+    40 % has the same composition as the whole buffer, and using the whole buffer removes sampling noise.
+    With this definition a uniformly random buffer scores ``~top_anchor_share`` (the paper's 0.1 for
+    RandER) and a buffer drawn after removing the top 10 % anchors scores exactly 0.
+
+    Args:
+        buffer_indices: ``(M,)`` global frame indices in the ER buffer (e.g. ``BufferManifest.indices``).
+        past_indices: ``(P,)`` global indices of all past frames that were scored (unique).
+        past_scores: ``(P,)`` mining scores aligned with ``past_indices`` (``MiningResult.scores``: lower =
+            more anchor-like; NaN = not scored, never an anchor).
+        sample_counts: optional ``(M,)`` number of times each buffer item was sampled during training.
+        top_anchor_share: fraction of past frames that count as top anchors (paper: 0.1).
+        most_sampled_share: fraction of the buffer kept as the most-sampled part (paper: 0.4).
+        higher_is_anchor: set True if larger scores mean more anchor-like.
+    """
+    buf = np.asarray(buffer_indices)
+    past = np.asarray(past_indices)
+    scores = np.asarray(past_scores, dtype=np.float64)
+    if buf.ndim != 1 or buf.size == 0 or not np.issubdtype(buf.dtype, np.integer):
+        raise ValueError(
+            f"`buffer_indices` must be a non-empty 1-D integer array; got {buf.dtype} {buf.shape}"
+        )
+    if past.ndim != 1 or past.size == 0 or not np.issubdtype(past.dtype, np.integer):
+        raise ValueError(
+            f"`past_indices` must be a non-empty 1-D integer array; got {past.dtype} {past.shape}"
+        )
+    if scores.shape != past.shape:
+        raise ValueError(
+            f"`past_scores` must align with `past_indices` (shape {past.shape}); got shape {scores.shape}"
+        )
+    if np.unique(past).size != past.size:
+        raise ValueError("`past_indices` must be unique (one mining score per past frame)")
+    for name, share in (("top_anchor_share", top_anchor_share), ("most_sampled_share", most_sampled_share)):
+        if not 0.0 < float(share) <= 1.0:
+            raise ValueError(f"`{name}` must be in (0, 1]; got {share!r}")
+
+    # Top anchors by rank among scored frames; NaN scores sort last so they never count as anchors.
+    key = -scores if higher_is_anchor else scores
+    key = np.where(np.isnan(key), np.inf, key)
+    n_scored = int(np.isfinite(scores).sum())
+    if n_scored == 0:
+        raise ValueError("`past_scores` are all NaN; mine anchors for the past frames first")
+    # floor (not round): a removal experiment that drops floor/round/ceil(10 %) of the best frames then
+    # always drops all of A, so its buffer scores exactly 0 whatever rounding the sampler uses.
+    n_top = max(1, math.floor(top_anchor_share * past.size + 1e-9))
+    n_top = min(n_top, n_scored)
+    anchor_set = past[np.argsort(key, kind="stable")[:n_top]]
+
+    # The most-sampled part of the buffer.
+    if sample_counts is None:
+        selected = buf
+    else:
+        counts = np.asarray(sample_counts, dtype=np.float64)
+        if counts.shape != buf.shape:
+            raise ValueError(
+                f"`sample_counts` must align with `buffer_indices` (shape {buf.shape}); got {counts.shape}"
+            )
+        if not np.isfinite(counts).all() or (counts < 0).any():
+            raise ValueError("`sample_counts` must be finite and non-negative")
+        n_sel = max(1, math.ceil(most_sampled_share * buf.size))
+        selected = buf[np.argsort(-counts, kind="stable")[:n_sel]]
+
+    missing = ~np.isin(selected, past)
+    if missing.any():
+        raise ValueError(
+            f"{int(missing.sum())} buffer indices are not among `past_indices` (e.g. {selected[missing][:5]}); "
+            "pass the global indices of all past frames that the buffer was drawn from"
+        )
+    return float(np.isin(selected, anchor_set).mean())
+
+
+# --------------------------------------------------------------------------------------------------------
+# Aggregation over runs
+# --------------------------------------------------------------------------------------------------------
+def mean_sem(values: Any) -> tuple[float, float]:
+    """Mean and standard error of the mean, ignoring NaN/None.
+
+    ``SEM = std(ddof=1) / sqrt(n)`` as used for the paper's error bars; 0 for a single value and
+    ``(nan, nan)`` when no finite value is given.
+    """
+    arr = np.asarray([np.nan if v is None else v for v in np.ravel(np.asarray(values, dtype=object))], float)
+    arr = arr[np.isfinite(arr)]
+    if arr.size == 0:
+        return float("nan"), float("nan")
+    if arr.size == 1:
+        return float(arr[0]), 0.0
+    return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
+
+
+def summarize_runs(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float | int]]:
+    """Aggregate scalar metrics of several runs (seeds / task orders) into ``{key: {mean, sem, n}}``.
+
+    Keys are the union over runs; a run that lacks a key, or holds NaN/None for it, does not count towards
+    its ``n``. Non-numeric values (lists, strings, e.g. per-task lists of :func:`all_metrics`) are skipped.
+    """
+    if isinstance(runs, Mapping):
+        raise ValueError("`runs` must be a list of per-run metric dicts, not a single dict")
+    collected: dict[str, list[float]] = {}
+    for k, run in enumerate(runs):
+        if not isinstance(run, Mapping):
+            raise ValueError(f"`runs[{k}]` must be a dict of metric name -> float; got {type(run).__name__}")
+        for key, value in run.items():
+            if value is None:
+                collected.setdefault(str(key), [])
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                continue
+            collected.setdefault(str(key), []).append(float(value))
+    out: dict[str, dict[str, float | int]] = {}
+    for key, vals in collected.items():
+        mean, sem = mean_sem(vals)
+        out[key] = {"mean": mean, "sem": sem, "n": int(np.isfinite(np.asarray(vals, float)).sum())}
+    return out
+
+
+def _json_float(x: float) -> float | None:
+    """NaN/inf are not valid JSON; map them to None (null)."""
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def all_metrics(
+    c: Any, task_names: Sequence[str], conflict_pairs: Sequence[tuple[str, str]] | None = None
+) -> dict[str, Any]:
+    """Every B.4 metric of one run as a JSON-safe dict (NaN becomes ``None``).
+
+    Keys: ``fwt``, ``nbt``, ``auc`` (floats), ``task_names``, ``fwt_per_task``, ``auc_per_task`` (``N``
+    lists), ``nbt_per_task`` (``N - 1``: the last task has none), ``delta_pairs`` (``[{"old", "new",
+    "delta"}]``), ``success_matrix`` (nested list), and ``task_conflict_nbt`` when ``conflict_pairs`` is
+    given.
+    """
+    arr = _as_success_matrix(c)
+    names = _check_names(task_names, arr.shape[0])
+    out: dict[str, Any] = {
+        "fwt": _json_float(fwt(arr)),
+        "nbt": _json_float(nbt(arr)),
+        "auc": _json_float(auc(arr)),
+        "task_names": names,
+        "fwt_per_task": [_json_float(v) for v in fwt_per_task(arr)],
+        "nbt_per_task": [_json_float(v) for v in nbt_per_task(arr)],
+        "auc_per_task": [_json_float(v) for v in auc_per_task(arr)],
+        "delta_pairs": [
+            {"old": old, "new": new, "delta": _json_float(d)} for old, new, d in delta_pairs(arr, names)
+        ],
+        "success_matrix": [[_json_float(v) for v in row] for row in arr],
+    }
+    if conflict_pairs is not None:
+        out["task_conflict_nbt"] = _json_float(task_conflict_nbt(arr, names, conflict_pairs))
+    return out

@@ -1,0 +1,416 @@
+"""Figures for continual-learning runs and studies; every function writes one PNG and returns its path.
+
+Figures are drawn with matplotlib's object-oriented API on an Agg canvas (``matplotlib.figure.Figure``),
+never through ``pyplot``: this works headless, does not change the caller's global backend, and does not
+leak figures in long training processes. scikit-learn (for PCA) is imported only inside the function that
+needs it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
+
+from lerobot_anchors.eval.metrics import _as_success_matrix, _check_names, pairwise_delta
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "plot_comparison",
+    "plot_delta_histogram",
+    "plot_latent_pca",
+    "plot_success_matrix",
+    "plot_sweep",
+    "plot_task_curves",
+]
+
+_DPI = 120
+
+
+def _new_figure(width: float, height: float) -> Figure:
+    fig = Figure(figsize=(width, height), dpi=_DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    """Write ``fig`` as PNG to ``path`` (parents created) and return the path."""
+    out = Path(path)
+    if out.suffix.lower() != ".png":
+        raise ValueError(f"`path` must end in .png (these plots are written as PNG); got {str(out)!r}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, format="png", bbox_inches="tight")
+    logger.info("wrote %s", out)
+    return out
+
+
+def _short(name: str, width: int = 28) -> str:
+    """Task descriptions are long sentences; keep tick labels readable."""
+    return name if len(name) <= width else name[: width - 1] + "\u2026"
+
+
+def plot_success_matrix(
+    c: Any, task_names: Sequence[str], path: str | Path, title: str | None = None
+) -> Path:
+    """Heatmap of the success matrix with the value in each cell.
+
+    Rows are the task evaluated, columns "after training task j". Zero-shot cells (``j < i``) are drawn in
+    grey italics so they are not read as retention; NaN cells are left blank.
+    """
+    arr = _as_success_matrix(c)
+    names = _check_names(task_names, arr.shape[0])
+    n = len(names)
+    size = max(3.5, 0.65 * n + 2.0)
+    fig = _new_figure(size + 1.0, size)
+    ax = fig.add_subplot()
+    img = ax.imshow(np.ma.masked_invalid(arr), cmap="viridis", vmin=0.0, vmax=1.0)
+    fig.colorbar(img, ax=ax, fraction=0.046, pad=0.04, label="success rate")
+    for i in range(n):
+        for j in range(n):
+            v = arr[i, j]
+            if not math.isfinite(v):
+                continue
+            zero_shot = j < i
+            ax.text(
+                j,
+                i,
+                f"{v:.2f}",
+                ha="center",
+                va="center",
+                fontsize=8 if n <= 10 else 6,
+                color=("0.6" if zero_shot else ("black" if v > 0.6 else "white")),
+                style="italic" if zero_shot else "normal",
+            )
+    labels = [_short(t) for t in names]
+    ax.set_xticks(range(n), labels, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(n), labels, fontsize=8)
+    ax.set_xlabel("after training task j")
+    ax.set_ylabel("task evaluated i")
+    ax.set_title(title or "Success matrix $c_{i,j}$")
+    return _save(fig, path)
+
+
+def plot_task_curves(c: Any, task_names: Sequence[str], path: str | Path, title: str | None = None) -> Path:
+    """Per-task success across the sequence (x = tasks trained so far), as in the paper's Figure 3.
+
+    Each task's curve is solid from the moment it is trained and dashed over its zero-shot part, so abrupt
+    drops at task borders (conflicts) and rebounds stand out.
+    """
+    arr = _as_success_matrix(c)
+    names = _check_names(task_names, arr.shape[0])
+    n = len(names)
+    fig = _new_figure(max(5.0, 0.7 * n + 3.0), 4.0)
+    ax = fig.add_subplot()
+    x = np.arange(1, n + 1)
+    cmap = _task_cmap(n)
+    for i in range(n):
+        color = cmap(i)
+        if i > 0 and np.isfinite(arr[i, : i + 1]).any():
+            ax.plot(x[: i + 1], arr[i, : i + 1], ls=":", color=color, alpha=0.5)
+        ax.plot(x[i:], arr[i, i:], marker="o", ms=3, color=color, label=_short(names[i], 40))
+    ax.set_xticks(x, [str(k) for k in x])
+    ax.set_xlabel("number of tasks trained")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.03, 1.03)
+    ax.grid(alpha=0.3)
+    ax.set_title(title or "Per-task success across the sequence")
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5), frameon=False)
+    return _save(fig, path)
+
+
+def _task_cmap(n: int):
+    import matplotlib
+
+    return matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+
+
+def plot_latent_pca(
+    old_latents: Any,
+    new_latents: Any,
+    path: str | Path,
+    *,
+    overlap_idx: Any = None,
+    disagreement_idx: Any = None,
+    anchor_idx: Any = None,
+    old_task_ids: Any = None,
+    max_points: int = 5000,
+    seed: int = 0,
+    title: str | None = None,
+) -> Path:
+    """2-D PCA of old- and new-task latents with the mining sets marked (paper Figures 4 and 5).
+
+    PCA is fitted on a joint (sub)sample of old and new latents so both live in one projection. Old points
+    are grey, or coloured by ``old_task_ids``; new points are red; ``overlap_idx`` (into new: the in-
+    distribution set), ``disagreement_idx`` (into new: the action-disagreement set) and ``anchor_idx`` (into
+    old: Memory Anchors) are overlaid. Each background cloud and each marked set is subsampled to at most
+    ``max_points`` points (seeded) so large datasets plot quickly.
+    """
+    from sklearn.decomposition import PCA
+
+    old = _as_latents(old_latents, "old_latents")
+    new = _as_latents(new_latents, "new_latents")
+    if old.shape[1] != new.shape[1]:
+        raise ValueError(
+            f"`old_latents` and `new_latents` must have the same latent size; got {old.shape[1]} and "
+            f"{new.shape[1]}"
+        )
+    if isinstance(max_points, bool) or not isinstance(max_points, (int, np.integer)) or max_points < 10:
+        raise ValueError(f"`max_points` must be an int >= 10; got {max_points!r}")
+    overlap = _as_index(overlap_idx, new.shape[0], "overlap_idx", "new_latents")
+    disagreement = _as_index(disagreement_idx, new.shape[0], "disagreement_idx", "new_latents")
+    anchors = _as_index(anchor_idx, old.shape[0], "anchor_idx", "old_latents")
+    task_ids = None
+    if old_task_ids is not None:
+        task_ids = np.asarray(old_task_ids)
+        if task_ids.shape != (old.shape[0],):
+            raise ValueError(
+                f"`old_task_ids` must have one entry per old latent ({old.shape[0]}); got shape {task_ids.shape}"
+            )
+
+    rng = np.random.default_rng([seed, 0x9CA])
+
+    def sub(idx: np.ndarray) -> np.ndarray:
+        return idx if idx.size <= max_points else np.sort(rng.choice(idx, max_points, replace=False))
+
+    old_sel = sub(np.arange(old.shape[0]))
+    new_sel = sub(np.arange(new.shape[0]))
+    fit_data = np.concatenate([old[old_sel], new[new_sel]])
+    n_comp = min(2, fit_data.shape[1], fit_data.shape[0])
+    pca = PCA(n_components=n_comp, random_state=seed).fit(fit_data)
+
+    def project(x: np.ndarray) -> np.ndarray:
+        z = pca.transform(x) if x.shape[0] else np.zeros((0, n_comp))
+        return z if n_comp == 2 else np.concatenate([z, np.zeros((z.shape[0], 2 - n_comp))], axis=1)
+
+    fig = _new_figure(6.5, 5.5)
+    ax = fig.add_subplot()
+    z_old = project(old[old_sel])
+    if task_ids is None:
+        ax.scatter(z_old[:, 0], z_old[:, 1], s=4, c="0.65", alpha=0.4, lw=0, label="old tasks")
+    else:
+        ids = task_ids[old_sel]
+        uniq = np.unique(ids).tolist()
+        cmap = _task_cmap(len(uniq))
+        for k, t in enumerate(uniq):
+            m = ids == t
+            ax.scatter(
+                z_old[m, 0], z_old[m, 1], s=4, color=cmap(k % cmap.N), alpha=0.4, lw=0, label=f"old task {t}"
+            )
+    z_new = project(new[new_sel])
+    ax.scatter(z_new[:, 0], z_new[:, 1], s=4, c="#e8706e", alpha=0.4, lw=0, label="new task")
+    if overlap.size:
+        z = project(new[sub(overlap)])
+        ax.scatter(
+            z[:, 0], z[:, 1], s=14, facecolors="none", edgecolors="#f0a030", lw=0.7, label="overlap (new)"
+        )
+    if disagreement.size:
+        z = project(new[sub(disagreement)])
+        ax.scatter(z[:, 0], z[:, 1], s=18, marker="x", c="#b01010", lw=0.9, label="action disagreement (new)")
+    if anchors.size:
+        z = project(old[sub(anchors)])
+        ax.scatter(
+            z[:, 0],
+            z[:, 1],
+            s=36,
+            marker="*",
+            c="#1f3fbf",
+            edgecolors="white",
+            lw=0.3,
+            label="memory anchors (old)",
+        )
+    ratio = pca.explained_variance_ratio_
+    ax.set_xlabel(f"PC1 ({100 * ratio[0]:.1f}% var.)")
+    ax.set_ylabel(f"PC2 ({100 * ratio[1]:.1f}% var.)" if n_comp == 2 else "PC2 (n/a: 1-D latents)")
+    ax.set_title(title or "Observation latents: old vs new task")
+    ax.legend(fontsize=7, markerscale=2, loc="best", framealpha=0.8)
+    return _save(fig, path)
+
+
+def _as_latents(x: Any, name: str) -> np.ndarray:
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        raise ValueError(f"`{name}` must be a non-empty (N, D) array of latents; got shape {arr.shape}")
+    if not np.isfinite(arr).all():
+        raise ValueError(f"`{name}` contains NaN/inf; check the encoder output")
+    return arr
+
+
+def _as_index(idx: Any, n: int, name: str, into: str) -> np.ndarray:
+    if idx is None:
+        return np.zeros(0, dtype=np.int64)
+    arr = np.asarray(idx)
+    if arr.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"`{name}` must be a 1-D integer array of row positions into `{into}`")
+    if arr.min() < 0 or arr.max() >= n:
+        raise ValueError(
+            f"`{name}` must index rows of `{into}` (0..{n - 1}); got range [{arr.min()}, {arr.max()}]. "
+            "Pass positions into the latent arrays, not global dataset indices"
+        )
+    return np.unique(arr.astype(np.int64))
+
+
+def plot_delta_histogram(
+    c_or_deltas: Any, path: str | Path, bins: int = 21, title: str | None = None
+) -> Path:
+    """Histogram of task-task interactions ``Delta_{i,j}`` (paper Figure 9).
+
+    ``c_or_deltas`` is a success matrix ``(N, N)``, a stack or list of success matrices (e.g. one per task
+    order, pooled as in the paper), or a 1-D array of deltas already computed.
+    """
+    deltas = _collect_deltas(c_or_deltas)
+    deltas = deltas[np.isfinite(deltas)]
+    if deltas.size == 0:
+        raise ValueError("`c_or_deltas` holds no finite task-task interaction (need >= 2 evaluated tasks)")
+    fig = _new_figure(5.0, 3.6)
+    ax = fig.add_subplot()
+    lim = max(0.05, float(np.abs(deltas).max()))
+    ax.hist(deltas, bins=np.linspace(-lim, lim, bins + 1), color="#4c72b0", edgecolor="white")
+    ax.axvline(0.0, color="black", lw=0.8)
+    ax.axvline(float(deltas.mean()), color="#c44e52", ls="--", lw=1.0, label=f"mean = {deltas.mean():.3f}")
+    ax.set_xlabel(r"$\Delta_{i,j} = c_{i,j-1} - c_{i,j}$  (> 0: task j made task i worse)")
+    ax.set_ylabel("count")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_title(title or f"Task-task interactions (n = {deltas.size})")
+    ax.legend(fontsize=8)
+    return _save(fig, path)
+
+
+def _collect_deltas(x: Any) -> np.ndarray:
+    if isinstance(x, (list, tuple)) and x and np.ndim(x[0]) == 2:
+        return np.concatenate([pairwise_delta(m).ravel() for m in x])
+    arr = np.asarray(x, dtype=np.float64)
+    if arr.ndim == 1:
+        return arr
+    if arr.ndim == 2:
+        return pairwise_delta(arr).ravel()
+    if arr.ndim == 3:
+        return np.concatenate([pairwise_delta(m).ravel() for m in arr])
+    raise ValueError(
+        "`c_or_deltas` must be a success matrix (N, N), a list/stack of them, or a 1-D array of deltas; "
+        f"got shape {arr.shape}"
+    )
+
+
+def _mean_sem_of(value: Any, where: str) -> tuple[float, float]:
+    """Accept ``(mean, sem)`` tuples or ``summarize_runs`` entries ``{"mean", "sem", ...}``."""
+    if isinstance(value, Mapping):
+        if "mean" not in value:
+            raise ValueError(
+                f"{where} must be (mean, sem) or a dict with 'mean' and 'sem'; got keys {list(value)}"
+            )
+        mean, sem = value["mean"], value.get("sem", 0.0)
+    elif isinstance(value, (tuple, list)) and len(value) == 2:
+        mean, sem = value
+    else:
+        raise ValueError(f"{where} must be (mean, sem) or a dict with 'mean' and 'sem'; got {value!r}")
+    mean = float("nan") if mean is None else float(mean)
+    sem = 0.0 if sem is None or not math.isfinite(float(sem)) else float(sem)
+    return mean, sem
+
+
+def plot_comparison(
+    results: Mapping[str, Mapping[str, Any]],
+    path: str | Path,
+    metrics: Sequence[str] = ("nbt", "auc", "fwt"),
+    title: str | None = None,
+) -> Path:
+    """Bar chart comparing methods on several metrics, with SEM error bars (one panel per metric).
+
+    ``results`` maps a method name to ``{metric: (mean, sem)}``; the ``{metric: {"mean", "sem", "n"}}``
+    output of :func:`~lerobot_anchors.eval.metrics.summarize_runs` is accepted too. A method missing a
+    metric gets no bar in that panel.
+    """
+    if not results:
+        raise ValueError("`results` is empty; pass {method_name: {metric: (mean, sem)}}")
+    if isinstance(metrics, str) or not metrics:
+        raise ValueError(f"`metrics` must be a non-empty sequence of metric names; got {metrics!r}")
+    methods = list(results)
+    for m in metrics:
+        if not any(m in results[name] for name in methods):
+            raise ValueError(
+                f"metric {m!r} is in no method's results; available: {sorted({k for r in results.values() for k in r})}"
+            )
+    fig = _new_figure(max(4.0, 1.2 + 0.55 * len(methods)) * len(metrics), 3.8)
+    axes = fig.subplots(1, len(metrics), squeeze=False)[0]
+    colors = _task_cmap(len(methods))
+    arrows = {"nbt": "\u2193", "auc": "\u2191", "fwt": "\u2191", "task_conflict_nbt": "\u2193"}
+    x = np.arange(len(methods))
+    for ax, metric in zip(axes, metrics):
+        means, sems = [], []
+        for name in methods:
+            if metric in results[name]:
+                mean, sem = _mean_sem_of(results[name][metric], f"results[{name!r}][{metric!r}]")
+            else:
+                mean, sem = float("nan"), 0.0
+            means.append(mean)
+            sems.append(sem)
+        ax.bar(x, means, yerr=sems, capsize=3, color=[colors(k % colors.N) for k in range(len(methods))])
+        for k, (mean, sem) in enumerate(zip(means, sems)):
+            if math.isfinite(mean):
+                ax.text(k, mean + sem, f"{mean:.2f}", ha="center", va="bottom", fontsize=7)
+        ax.axhline(0.0, color="black", lw=0.6)
+        ax.set_xticks(x, [_short(name, 16) for name in methods], rotation=30, ha="right", fontsize=8)
+        ax.set_title(f"{metric.upper()} {arrows.get(metric, '')}".strip())
+        ax.grid(axis="y", alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)
+
+
+def plot_sweep(
+    x: Sequence[float],
+    series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+    path: str | Path,
+    xlabel: str,
+    ylabel: str,
+    *,
+    logx: bool | None = None,
+    title: str | None = None,
+) -> Path:
+    """Line plot of ``mean +/- SEM`` per method over a swept value (e.g. buffer size, paper Figure 7).
+
+    ``logx=None`` switches to a log x axis when positive ``x`` spans more than a decade (0.5 % to 100 %).
+    """
+    xs = np.asarray(x, dtype=np.float64)
+    if xs.ndim != 1 or xs.size == 0 or not np.isfinite(xs).all():
+        raise ValueError(f"`x` must be a non-empty 1-D sequence of finite numbers; got shape {xs.shape}")
+    if not series:
+        raise ValueError("`series` is empty; pass {method_name: (means, sems)}")
+    fig = _new_figure(5.5, 3.8)
+    ax = fig.add_subplot()
+    for name, value in series.items():
+        if not isinstance(value, (tuple, list)) or len(value) != 2:
+            raise ValueError(f"`series[{name!r}]` must be a (means, sems) pair of sequences")
+        means = np.asarray([np.nan if v is None else v for v in value[0]], dtype=np.float64)
+        sems = np.asarray([0.0 if v is None else v for v in value[1]], dtype=np.float64)
+        if means.shape != xs.shape or sems.shape != xs.shape:
+            raise ValueError(
+                f"`series[{name!r}]` means/sems must have one value per x ({xs.size}); got {means.shape} "
+                f"and {sems.shape}"
+            )
+        sems = np.nan_to_num(sems, nan=0.0)
+        (line,) = ax.plot(xs, means, marker="o", ms=4, label=name)
+        ax.fill_between(xs, means - sems, means + sems, color=line.get_color(), alpha=0.2, lw=0)
+    if logx is None:
+        logx = bool((xs > 0).all() and xs.max() / xs.min() > 10.0)
+    if logx:
+        if (xs <= 0).any():
+            raise ValueError("`logx=True` needs all x > 0")
+        ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    return _save(fig, path)
