@@ -1,0 +1,342 @@
+"""Task splits, task orders and multi-dataset index offsets.
+
+Continual learning trains on one task at a time, so the trainer needs, for every task string of a
+LeRobot dataset, its episodes and the global frame indices (the ``index`` column) of those episodes,
+split into the frames it trains on and a few held-out episodes (the paper's step 2 of Algorithm 1
+measures action disagreement on held-out data). Everything here works on metadata only
+(``LeRobotDatasetMetadata`` or ``dataset.meta``): no frame is read, so it is cheap even for large
+datasets, and it only needs numpy (the samplers import it).
+
+Several source datasets are concatenated into one global index space by offsetting each one's indices
+by the sizes (``total_frames``) of those before it (:class:`MultiDatasetIndex`); samplers never see the
+difference.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+HELDOUT_FLAG = "--continual.heldout_episodes"
+
+
+# ── Multi-dataset offsets ──────────────────────────────────────────────────────────────────────────
+
+
+@dataclass(frozen=True)
+class MultiDatasetIndex:
+    """Concatenate several datasets' global frame indices into one index space.
+
+    Dataset ``p`` owns the global range ``[offsets[p], offsets[p] + sizes[p])``. ``sizes`` are the
+    datasets' ``meta.total_frames`` (the range of their ``index`` column), *not* the number of
+    selected frames of an ``episodes=`` subset: offsets must not depend on which episodes are loaded,
+    or a buffer manifest saved in one run would point at other frames in the next.
+    """
+
+    sizes: tuple[int, ...]
+    offsets: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        sizes = tuple(int(s) for s in self.sizes)
+        if not sizes:
+            raise ValueError("MultiDatasetIndex needs at least one dataset size (argument `sizes`).")
+        if any(s < 0 for s in sizes):
+            raise ValueError(f"MultiDatasetIndex sizes must be >= 0, got {sizes}.")
+        object.__setattr__(self, "sizes", sizes)
+        object.__setattr__(self, "offsets", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+
+    @classmethod
+    def from_metas(cls, metas: Sequence[Any]) -> MultiDatasetIndex:
+        """Build from ``LeRobotDatasetMetadata`` objects (or datasets with ``.meta``), in order."""
+        return cls(tuple(int(_as_meta(m).total_frames) for m in metas))
+
+    @property
+    def total(self) -> int:
+        """Size of the concatenated index space."""
+        return int(self.offsets[-1])
+
+    def __len__(self) -> int:
+        return len(self.sizes)
+
+    def to_global(self, dataset_pos: int | np.ndarray, index: int | np.ndarray) -> int | np.ndarray:
+        """Map ``(dataset position, that dataset's global index)`` to the concatenated index."""
+        pos = np.asarray(dataset_pos, dtype=np.int64)
+        idx = np.asarray(index, dtype=np.int64)
+        if np.any((pos < 0) | (pos >= len(self.sizes))):
+            raise IndexError(f"dataset_pos {dataset_pos} out of range: there are {len(self.sizes)} datasets.")
+        sizes = np.asarray(self.sizes, dtype=np.int64)
+        if np.any((idx < 0) | (idx >= sizes[pos])):
+            raise IndexError(
+                f"index {index} out of range for dataset position(s) {dataset_pos} (sizes {self.sizes})."
+            )
+        out = self.offsets[pos] + idx
+        return int(out) if out.ndim == 0 else out
+
+    def to_local(self, global_index: int | np.ndarray) -> tuple[int, int] | tuple[np.ndarray, np.ndarray]:
+        """Map a concatenated index back to ``(dataset position, that dataset's global index)``."""
+        g = np.asarray(global_index, dtype=np.int64)
+        if np.any((g < 0) | (g >= self.total)):
+            raise IndexError(f"global index {global_index} out of range [0, {self.total}).")
+        pos = np.searchsorted(self.offsets, g, side="right") - 1
+        local = g - self.offsets[pos]
+        if g.ndim == 0:
+            return int(pos), int(local)
+        return pos, local
+
+
+# ── Feature compatibility across datasets ──────────────────────────────────────────────────────────
+
+
+def _normalise(value: Any) -> Any:
+    """Make JSON-loaded and in-code feature specs comparable (tuples vs lists)."""
+    if isinstance(value, (list, tuple)):
+        return [_normalise(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _normalise(v) for k, v in value.items()}
+    return value
+
+
+def check_same_features(metas: Mapping[str, Any]) -> None:
+    """Raise ``ValueError`` unless all datasets have the same features (dtype, shape, names) and fps.
+
+    Concatenated datasets are served by one policy with one set of input/output features, and delta
+    windows are defined in frames, so a silent mismatch would either crash deep inside the policy or
+    (fps) give windows of different durations. The first dataset is the reference; the error names
+    the first mismatching feature and both datasets.
+    """
+    if not metas:
+        raise ValueError("check_same_features needs at least one dataset metadata (argument `metas`).")
+    items = [(name, _as_meta(m)) for name, m in metas.items()]
+    ref_name, ref = items[0]
+    for name, meta in items[1:]:
+        if int(meta.fps) != int(ref.fps):
+            raise ValueError(
+                f"Datasets {ref_name!r} and {name!r} have different fps ({ref.fps} vs {meta.fps}); "
+                "delta windows would cover different durations. Resample one of them."
+            )
+        ref_f, f = ref.features, meta.features
+        for key in ref_f:
+            if key not in f:
+                raise ValueError(
+                    f"Feature {key!r} is in dataset {ref_name!r} but missing from dataset {name!r}."
+                )
+        for key in f:
+            if key not in ref_f:
+                raise ValueError(
+                    f"Feature {key!r} is in dataset {name!r} but missing from dataset {ref_name!r}."
+                )
+        for key in ref_f:
+            for attr in ("dtype", "shape", "names"):
+                a, b = _normalise(ref_f[key].get(attr)), _normalise(f[key].get(attr))
+                if a != b:
+                    raise ValueError(
+                        f"Feature {key!r} differs in {attr}: {a!r} in dataset {ref_name!r} vs {b!r} in "
+                        f"dataset {name!r}. All datasets of one run must share features."
+                    )
+
+
+# ── Task order ─────────────────────────────────────────────────────────────────────────────────────
+
+
+def task_order(tasks: Sequence[str], order_seed: int | None) -> list[str]:
+    """Return the training order of ``tasks``.
+
+    ``order_seed=None`` keeps the given order. Any integer, **including 0**, draws a permutation with
+    ``np.random.default_rng(order_seed).permutation(len(tasks))``: seeds 0, 1, 2 are the paper's three
+    orders. The draw can coincide with the identity or with another seed's order by chance (for three
+    tasks, seed 1 gives the given order and seeds 0 and 2 give the same one), so pick seeds for a
+    short task list by looking at the orders they produce.
+    """
+    tasks = list(tasks)
+    if len(set(tasks)) != len(tasks):
+        dup = sorted({t for t in tasks if tasks.count(t) > 1})
+        raise ValueError(f"task_order: duplicate task(s) {dup} in `tasks`; each task must appear once.")
+    if order_seed is None:
+        return tasks
+    perm = np.random.default_rng(int(order_seed)).permutation(len(tasks))
+    return [tasks[i] for i in perm]
+
+
+# ── Task split ─────────────────────────────────────────────────────────────────────────────────────
+
+
+def _as_meta(obj: Any) -> Any:
+    """Accept a ``LeRobotDatasetMetadata`` or anything with a ``.meta`` (a ``LeRobotDataset``)."""
+    if hasattr(obj, "episodes") and hasattr(obj, "total_frames") and hasattr(obj, "features"):
+        return obj
+    meta = getattr(obj, "meta", None)
+    if meta is None:
+        raise TypeError(
+            f"Expected a LeRobotDatasetMetadata or a LeRobotDataset (with `.meta`), got {type(obj).__name__}."
+        )
+    return meta
+
+
+def _episode_table(meta: Any) -> dict[str, Any]:
+    """Episode index, frame range and task list of every episode, read from ``meta.episodes``."""
+    eps = meta.episodes
+    if eps is None:
+        raise ValueError("The dataset metadata has no episodes loaded (meta.episodes is None).")
+    cols = eps.select_columns(["episode_index", "tasks", "dataset_from_index", "dataset_to_index"]).to_dict()
+    return {
+        "episode_index": np.asarray(cols["episode_index"], dtype=np.int64),
+        "tasks": [list(t) for t in cols["tasks"]],
+        "from": np.asarray(cols["dataset_from_index"], dtype=np.int64),
+        "to": np.asarray(cols["dataset_to_index"], dtype=np.int64),
+    }
+
+
+@dataclass
+class TaskSplit:
+    """Episodes and global frames of each task, with the last episodes of each task held out.
+
+    Episode ids are the datasets' ``episode_index`` values; with several datasets they are offset by the
+    episode counts of the datasets before (``episode_offsets``), like frame indices are offset by
+    ``index.offsets``. Build it with :func:`split_by_task`.
+    """
+
+    tasks: list[str]
+    available_tasks: list[str]
+    n_heldout: int
+    episodes_by_task: dict[str, np.ndarray]
+    episode_from: np.ndarray
+    episode_to: np.ndarray
+    episode_of_frame: np.ndarray
+    index: MultiDatasetIndex
+    episode_offsets: np.ndarray
+
+    def _check(self, task: str) -> None:
+        if task not in self.episodes_by_task:
+            raise KeyError(f"Task {task!r} is not in this split; its tasks are {self.tasks}.")
+
+    def episodes(self, task: str) -> np.ndarray:
+        """All episode ids of ``task`` (sorted)."""
+        self._check(task)
+        return self.episodes_by_task[task].copy()
+
+    def train_episodes(self, task: str) -> np.ndarray:
+        """Episode ids of ``task`` used for training: all but the last ``n_heldout``."""
+        eps = self.episodes(task)
+        return eps[: len(eps) - self.n_heldout]
+
+    def heldout_episodes(self, task: str) -> np.ndarray:
+        """The last ``n_heldout`` episode ids of ``task``."""
+        eps = self.episodes(task)
+        return eps[len(eps) - self.n_heldout :]
+
+    def _frames(self, episodes: np.ndarray) -> np.ndarray:
+        if len(episodes) == 0:
+            return np.zeros(0, dtype=np.int64)
+        return np.concatenate(
+            [np.arange(self.episode_from[e], self.episode_to[e], dtype=np.int64) for e in episodes]
+        )
+
+    def frame_ranges(self, task: str) -> list[tuple[int, int]]:
+        """``[dataset_from_index, dataset_to_index)`` (global) of each episode of ``task``."""
+        return [(int(self.episode_from[e]), int(self.episode_to[e])) for e in self.episodes(task)]
+
+    def frames(self, task: str) -> np.ndarray:
+        """Global indices of all frames of ``task``."""
+        return self._frames(self.episodes(task))
+
+    def train_frames(self, task: str) -> np.ndarray:
+        """Global indices of the training frames of ``task``."""
+        return self._frames(self.train_episodes(task))
+
+    def heldout_frames(self, task: str) -> np.ndarray:
+        """Global indices of the held-out frames of ``task``."""
+        return self._frames(self.heldout_episodes(task))
+
+
+def split_by_task(meta: Any | Sequence[Any], tasks: Sequence[str] | None, heldout_episodes: int) -> TaskSplit:
+    """Map each task to its episodes and frames and hold out its last ``heldout_episodes`` episodes.
+
+    Args:
+        meta: a ``LeRobotDatasetMetadata`` (or ``LeRobotDataset``), or a sequence of them to be
+            concatenated with :class:`MultiDatasetIndex` offsets. The whole dataset is described, even
+            if a ``LeRobotDataset`` was loaded with an ``episodes=`` subset.
+        tasks: the task strings (as in the dataset's ``task`` column) the run trains on; ``None`` means
+            every task of the dataset(s), in order of first appearance.
+        heldout_episodes: how many of the last episodes (by episode id) of each task to hold out.
+
+    Raises:
+        ValueError: an episode has zero or several tasks (naming it), a requested task is not in the
+            data, or a task would keep no training episode (naming it and ``--continual.heldout_episodes``).
+    """
+    if isinstance(heldout_episodes, bool) or not isinstance(heldout_episodes, (int, np.integer)):
+        raise TypeError(f"{HELDOUT_FLAG} must be an integer, got {heldout_episodes!r}.")
+    if heldout_episodes < 0:
+        raise ValueError(f"{HELDOUT_FLAG} must be >= 0, got {heldout_episodes}.")
+    metas = [_as_meta(m) for m in meta] if isinstance(meta, (list, tuple)) else [_as_meta(meta)]
+    index = MultiDatasetIndex.from_metas(metas)
+
+    ep_from, ep_to, ep_task = [], [], []
+    episode_offsets = [0]
+    for pos, m in enumerate(metas):
+        table = _episode_table(m)
+        n_eps = int(m.total_episodes)
+        where = f" of dataset {pos} ({getattr(m, 'repo_id', '?')})" if len(metas) > 1 else ""
+        if len(table["episode_index"]) != n_eps or not np.array_equal(
+            np.sort(table["episode_index"]), np.arange(n_eps)
+        ):
+            raise ValueError(f"Episode indices{where} are not 0..{n_eps - 1}; the metadata is inconsistent.")
+        f = np.zeros(n_eps, dtype=np.int64)
+        t = np.zeros(n_eps, dtype=np.int64)
+        names: list[str] = [""] * n_eps
+        for ep, ep_tasks, a, b in zip(table["episode_index"], table["tasks"], table["from"], table["to"]):
+            if len(ep_tasks) != 1:
+                raise ValueError(
+                    f"Episode {int(ep)}{where} has {len(ep_tasks)} tasks {ep_tasks}; continual task splits "
+                    "need every episode to belong to exactly one task."
+                )
+            f[ep], t[ep], names[ep] = a, b, ep_tasks[0]
+        ep_from.append(f + index.offsets[pos])
+        ep_to.append(t + index.offsets[pos])
+        ep_task.extend(names)
+        episode_offsets.append(episode_offsets[-1] + n_eps)
+
+    episode_from = np.concatenate(ep_from)
+    episode_to = np.concatenate(ep_to)
+    available = list(dict.fromkeys(ep_task))
+    task_arr = np.asarray(ep_task, dtype=object)
+
+    selected = available if tasks is None else list(tasks)
+    if len(set(selected)) != len(selected):
+        raise ValueError(f"split_by_task: duplicate task(s) in `tasks`: {selected}.")
+    missing = [t for t in selected if t not in available]
+    if missing:
+        raise ValueError(f"Task(s) {missing} are not in the dataset; available tasks: {available}.")
+
+    episodes_by_task: dict[str, np.ndarray] = {}
+    for task in selected:
+        eps = np.flatnonzero(task_arr == task).astype(np.int64)
+        if len(eps) <= heldout_episodes:
+            raise ValueError(
+                f"Task {task!r} has {len(eps)} episode(s); holding out {heldout_episodes} would leave no "
+                f"training episode. Lower {HELDOUT_FLAG} (at most {len(eps) - 1} for this task)."
+            )
+        episodes_by_task[task] = eps
+
+    episode_of_frame = np.full(index.total, -1, dtype=np.int64)
+    for e, (a, b) in enumerate(zip(episode_from, episode_to)):
+        episode_of_frame[a:b] = e
+    if np.any(episode_of_frame < 0):
+        logger.warning("%d frame(s) belong to no episode in the metadata.", int(np.sum(episode_of_frame < 0)))
+
+    return TaskSplit(
+        tasks=selected,
+        available_tasks=available,
+        n_heldout=int(heldout_episodes),
+        episodes_by_task=episodes_by_task,
+        episode_from=episode_from,
+        episode_to=episode_to,
+        episode_of_frame=episode_of_frame,
+        index=index,
+        episode_offsets=np.asarray(episode_offsets, dtype=np.int64),
+    )
