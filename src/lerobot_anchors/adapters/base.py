@@ -1,0 +1,275 @@
+"""The `PolicyAdapter` protocol and the pieces every adapter shares.
+
+Adapters are the only code that touches a policy's internals. The miner needs two things from a policy
+(paper §4, Appendix B.1): the observation latent the action head conditions on (Steps 1 and 3) and the
+"noise the label, denoise it back" action disagreement (Step 2). Both are expressed here in terms that hold
+for the diffusion family (DDPM/DDIM timesteps) *and* for flow matching (pi0, pi0.5, SmolVLA: time t in
+[0, 1], t=1 is noise), so those adapters can be added without changing any caller:
+
+* ``level`` is a fraction of the noise schedule in (0, 1]: diffusion starts at timestep
+  ``round(level * num_train_timesteps)``, flow matching at time ``t0 = level``. ``level = 1.0`` always means
+  "sample from pure noise", i.e. the policy's ordinary inference distribution.
+* Batches are LeRobot-preprocessed (normalised, on the policy's device) with delta-timestamp windows, and
+  all outputs live in the *normalised* action space, so disagreement is comparable across action dims.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from abc import ABC, abstractmethod
+from collections.abc import Iterator, Sequence
+from typing import Protocol, runtime_checkable
+
+import torch
+from torch import Tensor, nn
+
+ACTION_KEY = "action"
+ACTION_PAD_KEY = "action_is_pad"
+
+#: One generator for the whole batch, or one per batch element (makes a frame's noise independent of
+#: which other frames share its batch: see :func:`lerobot_anchors.adapters.encode.encode_frames`).
+GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
+
+
+@runtime_checkable
+class PolicyAdapter(Protocol):
+    """What the anchor miner and the trainer may ask of a policy.
+
+    Implementations must run everything in eval mode under ``torch.inference_mode()`` and leave the policy
+    exactly as they found it (training flags, scheduler state, RNG-free unless a generator is given).
+    Optional fast path used by ``encode_frames`` when present:
+    ``encode_and_disagreement(batch, level, generator) -> (latents, disagreement)`` (one observation pass).
+    """
+
+    policy: nn.Module
+
+    @property
+    def device(self) -> torch.device:
+        """Device of the policy's parameters (batches must be, or are moved, there)."""
+        ...
+
+    @property
+    def latent_dim(self) -> int:
+        """D of :meth:`encode`'s output."""
+        ...
+
+    @property
+    def num_obs_features(self) -> int:
+        """Features per observation step (``latent_dim = n_obs_steps * num_obs_features`` for diffusion)."""
+        ...
+
+    @property
+    def horizon(self) -> int:
+        """Length H of the action chunk the policy denoises."""
+        ...
+
+    @property
+    def action_dim(self) -> int:
+        """A, the action size of the (unpadded) chunk."""
+        ...
+
+    def encode(self, batch: dict) -> Tensor:
+        """(B, D) float observation latent the action head conditions on."""
+        ...
+
+    def denoise_from(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor:
+        """(B, H, A) chunk obtained by noising ``batch["action"]`` to ``level`` and denoising to t=0."""
+        ...
+
+    def action_disagreement(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor:
+        """(B,) distance between :meth:`denoise_from` and the label chunk (see :func:`chunk_disagreement`)."""
+        ...
+
+
+def unwrap_policy(policy: nn.Module) -> nn.Module:
+    """Strip accelerate/DDP (``.module``) and ``torch.compile`` (``._orig_mod``) wrappers.
+
+    Why: the trainer hands over whatever ``accelerator.prepare`` returned; the adapter needs the LeRobot
+    policy object itself to reach ``policy.diffusion`` and friends.
+    """
+    seen: set[int] = set()
+    while id(policy) not in seen:
+        seen.add(id(policy))
+        inner = getattr(policy, "module", None)
+        if isinstance(inner, nn.Module):
+            policy = inner
+            continue
+        inner = getattr(policy, "_orig_mod", None)
+        if isinstance(inner, nn.Module):
+            policy = inner
+    return policy
+
+
+def check_level(level: float) -> float:
+    """Validate a noise level; return it as a float.
+
+    Why a fraction and not a timestep: the same number then means "how much of the schedule" for diffusion
+    (step ``level * T``) and for flow matching (time ``level``), so configs carry over between policy types.
+    """
+    try:
+        value = float(level)
+    except (TypeError, ValueError) as err:
+        raise TypeError(f"`level` must be a float in (0, 1], got {level!r}") from err
+    if not math.isfinite(value) or not (0.0 < value <= 1.0):
+        raise ValueError(
+            f"`level` must be in (0, 1] (a fraction of the noise schedule; the paper's step 20 of 100 is "
+            f"level=0.2, and 1.0 means sampling from pure noise), got {level!r}"
+        )
+    return value
+
+
+def randn(shape: Sequence[int], generator: GeneratorLike, device: torch.device, dtype: torch.dtype) -> Tensor:
+    """Standard normal noise drawn from ``generator`` (one, a list with one per row, or None).
+
+    Noise is drawn on the generator's device and moved, so a CPU generator gives the same numbers whether
+    the policy runs on CPU or GPU (this mirrors ``diffusers.utils.torch_utils.randn_tensor``, which the
+    DDPM scheduler uses for its per-step noise).
+    """
+    shape = tuple(int(s) for s in shape)
+    if generator is None:
+        return torch.randn(shape, device=device, dtype=dtype)
+    if isinstance(generator, torch.Generator):
+        return torch.randn(shape, generator=generator, device=generator.device, dtype=dtype).to(device)
+    generators = list(generator)
+    if len(generators) != shape[0]:
+        raise ValueError(
+            f"`generator` is a list of {len(generators)} generators but the batch has {shape[0]} rows: "
+            "pass one generator per batch element, or a single torch.Generator"
+        )
+    rows = [torch.randn((1, *shape[1:]), generator=g, device=g.device, dtype=dtype) for g in generators]
+    return torch.cat(rows).to(device)
+
+
+def scheduler_generator(generator: GeneratorLike) -> torch.Generator | list[torch.Generator] | None:
+    """Form that diffusers' ``randn_tensor`` accepts (a list of length one is treated as a single one)."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return generator
+    return list(generator)
+
+
+def chunk_disagreement(pred: Tensor, label: Tensor, action_is_pad: Tensor | None = None) -> Tensor:
+    """Per-frame distance between a predicted and a label action chunk, both (B, H, A).
+
+    Definition (kept identical across adapters so thresholds are comparable):
+    ``d = sqrt( sum_{valid h, a} (pred - label)^2 / (n_valid_steps * A) )``, i.e. the paper's
+    ``||â - a||_2`` over the non-padded steps divided by ``sqrt(#valid elements)`` (an RMS error).
+
+    Why normalise: frames near an episode's end have copy-padded action steps (``action_is_pad``) that
+    carry no label information; dividing by the number of valid elements keeps those frames on the same
+    scale as full-window ones. For unpadded frames it is the paper's L2 times the constant
+    ``1/sqrt(H*A)``, which leaves the μ+2σ / top-share selection of Step 2 unchanged. A frame whose
+    whole chunk is padded (cannot happen with LeRobot windows, whose current step is always valid) gets 0.
+    """
+    if pred.shape != label.shape or pred.ndim != 3:
+        raise ValueError(
+            f"pred and label must both be (B, H, A), got {tuple(pred.shape)} and {tuple(label.shape)}"
+        )
+    sq = (pred.float() - label.float()).pow(2).sum(dim=-1)  # (B, H)
+    if action_is_pad is None:
+        valid = torch.ones_like(sq, dtype=torch.bool)
+    else:
+        if action_is_pad.shape != sq.shape:
+            raise ValueError(
+                f"`action_is_pad` must be (B, H) = {tuple(sq.shape)} to match the action chunk, "
+                f"got {tuple(action_is_pad.shape)}"
+            )
+        valid = ~action_is_pad.to(device=sq.device, dtype=torch.bool)
+    n_elem = valid.sum(dim=1).to(sq.dtype) * pred.shape[-1]
+    return torch.sqrt((sq * valid).sum(dim=1) / n_elem.clamp_min(1.0))
+
+
+@contextlib.contextmanager
+def eval_mode(module: nn.Module) -> Iterator[None]:
+    """Put ``module`` in eval mode, and restore every submodule's own training flag afterwards.
+
+    Why per submodule: trainers sometimes keep parts frozen in eval mode (e.g. a vision backbone) while the
+    rest trains; ``module.train(previous)`` alone would flip those too.
+    """
+    flags = [(m, m.training) for m in module.modules()]
+    module.eval()
+    try:
+        yield
+    finally:
+        for m, was_training in flags:
+            m.training = was_training
+
+
+class AdapterBase(ABC):
+    """Shared plumbing for concrete adapters: device handling, label checks, the disagreement metric."""
+
+    policy: nn.Module
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.policy.parameters()).device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.policy.parameters()).dtype
+
+    @property
+    @abstractmethod
+    def latent_dim(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def num_obs_features(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def horizon(self) -> int: ...
+
+    @property
+    @abstractmethod
+    def action_dim(self) -> int: ...
+
+    @abstractmethod
+    def encode(self, batch: dict) -> Tensor: ...
+
+    @abstractmethod
+    def denoise_from(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor: ...
+
+    def action_disagreement(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor:
+        """(B,) :func:`chunk_disagreement` between the denoised chunk and ``batch["action"]``."""
+        with torch.inference_mode():
+            return self._disagreement(self.denoise_from(batch, level, generator=generator), batch)
+
+    def encode_and_disagreement(
+        self, batch: dict, level: float, generator: GeneratorLike = None
+    ) -> tuple[Tensor, Tensor]:
+        """Both outputs at once; adapters override this to encode the observation only once."""
+        return self.encode(batch), self.action_disagreement(batch, level, generator=generator)
+
+    def _disagreement(self, pred: Tensor, batch: dict) -> Tensor:
+        label = self._label_chunk(batch)
+        pad = batch.get(ACTION_PAD_KEY)
+        if pad is not None:
+            pad = pad.to(pred.device)
+        return chunk_disagreement(pred, label, pad)
+
+    # ----- helpers for subclasses -----
+    def _to_device(self, batch: dict) -> dict:
+        """Shallow copy of ``batch`` with tensors on the policy's device (no copy if already there)."""
+        device = self.device
+        return {
+            k: v.to(device) if isinstance(v, Tensor) and v.device != device else v for k, v in batch.items()
+        }
+
+    def _label_chunk(self, batch: dict) -> Tensor:
+        """The normalised ground-truth chunk ``batch["action"]`` as (B, H, A), validated."""
+        if ACTION_KEY not in batch:
+            raise KeyError(
+                f"batch has no '{ACTION_KEY}': denoise_from/action_disagreement need the (normalised) label "
+                "chunk; build the dataset with the policy's delta_timestamps "
+                "(lerobot.datasets.factory.resolve_delta_timestamps) and run the preprocessor"
+            )
+        action = batch[ACTION_KEY]
+        expected = (self.horizon, self.action_dim)
+        if action.ndim != 3 or tuple(action.shape[1:]) != expected:
+            raise ValueError(
+                f"batch['{ACTION_KEY}'] must be (B, {expected[0]}, {expected[1]}) (horizon, action_dim), got "
+                f"{tuple(action.shape)}: load the dataset with delta_timestamps from "
+                "resolve_delta_timestamps(policy.config, ds_meta)"
+            )
+        return action.to(device=self.device, dtype=self.dtype)
