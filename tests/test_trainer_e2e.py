@@ -1,0 +1,169 @@
+"""End to end: a real DiffusionPolicy, a real LeRobotDataset from the fetch_goals experts, the real MuJoCo
+env, launched as users launch it. Tiny sizes: this checks wiring and bookkeeping, not learning."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lerobot_anchors.eval.metrics import all_metrics
+from lerobot_anchors.samplers import BufferManifest
+
+BIN = Path(sys.executable).parent
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+SHORT = ["push_left", "push_right", "push_far"]
+TASKS = ["push the block to the left", "push the block to the right", "push the block away from the robot"]
+POLICY = [
+    "--policy.type=diffusion", "--policy.device=cpu", "--policy.push_to_hub=false",
+    "--policy.horizon=8", "--policy.n_action_steps=4", "--policy.drop_n_last_frames=3",
+    "--policy.down_dims=[16,32]", "--policy.diffusion_step_embed_dim=16", "--policy.num_inference_steps=4",
+    "--policy.noise_scheduler_type=DDIM",
+]
+
+
+@pytest.fixture(scope="module")
+def fetch_dataset(tmp_path_factory) -> tuple[str, Path]:
+    from lerobot_anchors.data.generate import generate_dataset
+    from lerobot_anchors.envs.common import make_suite
+
+    root = tmp_path_factory.mktemp("fetch") / "fg"
+    generate_dataset(make_suite("fetch_goals", tasks=SHORT), SHORT, episodes_per_task=4, repo_id="local/fg",
+                     root=root, seed=0, progress=False)
+    return "local/fg", root
+
+
+def continual_args(dataset, out: Path, sampler="anchor", n_tasks=3, steps=6, extra=()):
+    repo_id, root = dataset
+    tasks = ",".join(TASKS[:n_tasks])
+    return [
+        f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", *POLICY,
+        "--env.type=fetch_goals", f"--env.task={','.join(SHORT)}",
+        f"--continual.sampler={sampler}", f"--continual.tasks=[{tasks}]",
+        f"--continual.steps_per_task={steps}", "--continual.eval.n_episodes=2", "--continual.eval.batch_size=2",
+        "--continual.buffer.budget=0.3", "--continual.miner.k=3", "--batch_size=8", "--log_freq=0",
+        "--seed=7", f"--output_dir={out}", *extra,
+    ]
+
+
+def run(cmd, timeout=600, env=ENV):
+    return subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=timeout)
+
+
+def read(path: Path):
+    return json.loads(path.read_text())
+
+
+def task_dirs(out: Path) -> list[Path]:
+    return sorted((out / "continual" / "tasks").iterdir())
+
+
+def test_lerobot_train_continual_anchor_end_to_end(fetch_dataset, tmp_path):
+    out = tmp_path / "run"
+    res = run([str(BIN / "lerobot-train"), *continual_args(fetch_dataset, out)])
+    assert res.returncode == 0, res.stderr[-4000:]
+    cdir = out / "continual"
+    cfg = read(cdir / "config.json")
+    assert cfg["continual"]["sampler"] == "anchor"
+
+    sm = read(cdir / "success_matrix.json")
+    assert sm["tasks"] == TASKS
+    c = np.array([[np.nan if v is None else v for v in row] for row in sm["matrix"]], dtype=float)
+    assert c.shape == (3, 3)
+    for j in range(3):  # after task j every seen task i <= j was evaluated, the rest not
+        assert not np.isnan(c[: j + 1, j]).any() and np.isnan(c[j + 1 :, j]).all()
+    assert ((c[~np.isnan(c)] >= 0) & (c[~np.isnan(c)] <= 1)).all()
+    loss = np.array([[np.nan if v is None else v for v in row] for row in read(cdir / "loss_matrix.json")["matrix"]])
+    assert loss.shape == (3, 3) and np.isfinite(np.diag(loss)).all()
+
+    metrics = read(cdir / "metrics.json")
+    recomputed = all_metrics(c, TASKS)
+    assert metrics["complete"] is True
+    for key in ("fwt", "nbt", "auc"):
+        assert metrics[key] == pytest.approx(recomputed[key])
+
+    dirs = task_dirs(out)
+    assert len(dirs) == 3
+    past_sizes = [0]
+    for n, d in enumerate(dirs):
+        m = BufferManifest.load(d / "buffer_manifest.json")
+        assert (d / "eval.json").exists()
+        if n == 0:
+            assert len(m) == 0
+            continue
+        assert len(m) > 0 and len(set(m.indices.tolist())) == len(m)
+        assert set(m.task_ids.tolist()) <= set(range(n))  # no current-task frames
+        assert "anchor" in set(m.reasons.tolist())
+        report = read(d / "mining_report.json")
+        assert report["n_new"] > 0 and report["top_anchors"]
+        assert {"mu", "sigma", "threshold"} <= set(report["thresholds"])
+        assert all(a["task"] in TASKS[:n] for a in report["top_anchors"])
+        assert (d / "latent_pca.png").stat().st_size > 0
+        past_sizes.append(report["n_old"])
+    assert past_sizes[2] > past_sizes[1]  # the past grows with the tasks
+    for png in ("success_matrix.png", "task_curves.png", "delta_histogram.png"):
+        assert (cdir / "plots" / png).stat().st_size > 0
+
+    # every task's checkpoint is a normal LeRobot checkpoint that lerobot-eval loads
+    last = out / "checkpoints" / "last" / "pretrained_model"
+    ev = run([str(BIN / "lerobot-eval"), f"--policy.path={last}", "--env.type=fetch_goals",
+              f"--env.task={','.join(SHORT)}", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
+              f"--output_dir={tmp_path / 'eval'}", "--policy.device=cpu"])
+    assert ev.returncode == 0, ev.stderr[-3000:]
+
+
+def _final_state(out: Path):
+    c = read(out / "continual" / "success_matrix.json")["matrix"]
+    manifests = [BufferManifest.load(d / "buffer_manifest.json") for d in task_dirs(out)]
+    return c, manifests
+
+
+def test_kill_and_resume_matches_uninterrupted_run(fetch_dataset, tmp_path):
+    extra = ["--continual.save_freq=3"]
+    ref = tmp_path / "ref"
+    res = run([str(BIN / "lerobot-continual-train"), *continual_args(fetch_dataset, ref, extra=extra)])
+    assert res.returncode == 0, res.stderr[-4000:]
+
+    out = tmp_path / "crashy"
+    args = [str(BIN / "lerobot-continual-train"), *continual_args(fetch_dataset, out, extra=extra)]
+    # killed right after task 0 ends (its checkpoint written, evaluation not yet done) ...
+    r1 = run(args, env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "task_end:0"})
+    assert r1.returncode == 17, r1.stderr[-3000:]
+    # ... then in the middle of task 1 (global step 9 = step 3 of task 1) ...
+    r2 = run([*args, "--resume=true"], env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "step:9"})
+    assert r2.returncode == 17, r2.stderr[-3000:]
+    state = read(out / "continual" / "state.json")
+    assert state["trained"] == [True, False, False] and state["evaluated"] == [True, False, False]
+    # ... and finally resumed to the end.
+    r3 = run([*args, "--resume=true"])
+    assert r3.returncode == 0, r3.stderr[-4000:]
+    assert "Resumed weights" in r3.stderr
+
+    c_ref, m_ref = _final_state(ref)
+    c_out, m_out = _final_state(out)
+    assert c_out == c_ref
+    assert len(m_out) == len(m_ref) == 3
+    for a, b in zip(m_ref, m_out):
+        assert a.equals(b)
+    loss_ref = read(ref / "continual" / "loss_matrix.json")["matrix"]
+    loss_out = read(out / "continual" / "loss_matrix.json")["matrix"]
+    np.testing.assert_allclose(np.array(loss_out, dtype=float), np.array(loss_ref, dtype=float), rtol=1e-5)
+
+
+def test_two_process_ddp_run_has_rank_identical_manifests(fetch_dataset, tmp_path):
+    out = tmp_path / "ddp"
+    torchrun = BIN / "torchrun"
+    cmd = [str(torchrun), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-continual-train"),
+           *continual_args(fetch_dataset, out, n_tasks=2, steps=4)]
+    res = run(cmd, timeout=900)
+    assert res.returncode == 0, res.stderr[-5000:]
+    for d in task_dirs(out):
+        digests = [read(p) for p in sorted((d / "ranks").glob("rank*.json"))]
+        assert [x["rank"] for x in digests] == [0, 1]
+        assert digests[0]["sha256"] == digests[1]["sha256"] and digests[0]["n"] == digests[1]["n"]
+    assert read(out / "continual" / "metrics.json")["complete"] is True
