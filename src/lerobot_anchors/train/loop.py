@@ -345,6 +345,9 @@ class ContinualRun:
             from lerobot.datasets.compute_stats import aggregate_stats
 
             stats = aggregate_stats([s.meta.stats for s in self.sources])
+        from lerobot.utils.random_utils import set_seed
+
+        set_seed(self.seed, accelerator=self.accelerator)  # the initial weights, as in lerobot-train
         self.policy = make_policy(cfg=cfg.policy, ds_meta=meta0, rename_map=cfg.rename_map)
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             policy_cfg=cfg.policy, dataset_stats=stats
