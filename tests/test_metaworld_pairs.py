@@ -1,0 +1,355 @@
+"""``metaworld_pairs``: MetaWorld v3 opposite pairs from shared intermediate states, with LeRobot plumbing.
+
+Real MetaWorld/MuJoCo physics and real LeRobot objects throughout; small episode counts keep it fast.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from lerobot_anchors.envs import metaworld_pairs as mp
+from lerobot_anchors.envs.common import SuiteConfigError, make_suite
+from lerobot_anchors.envs.conditioning import language_available
+
+PAIR = "drawer-open-v3,drawer-close-v3"
+
+
+@pytest.fixture(scope="module")
+def suite() -> mp.MetaWorldPairsSuite:
+    return mp.MetaWorldPairsSuite()
+
+
+def run_episode(suite, env, seed: int, policy: str = "expert", max_steps: int | None = None):
+    """(success, steps) for one episode of the expert (or of a do-nothing policy)."""
+    obs, info = env.reset(seed=seed)
+    assert info["is_success"] is False
+    expert = suite.make_expert(env)
+    steps = 0
+    while steps < (max_steps or suite.episode_length):
+        action = expert(env, obs) if policy == "expert" else np.zeros(4, np.float32)
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        if terminated or truncated:
+            break
+    return bool(info["is_success"]), steps
+
+
+def test_every_default_task_expert_succeeds_from_mid_states(suite):
+    assert suite.task_names() == list(mp.DEFAULT_TASKS)
+    for task in suite.task_names():
+        env = suite.make_env(task)
+        results = [run_episode(suite, env, seed) for seed in range(20)]
+        rate = np.mean([ok for ok, _ in results])
+        assert rate >= 0.95, f"{task}: expert success {rate:.2f} over 20 seeded episodes"
+        # Doing nothing must not succeed: the start state is strictly between both success regions.
+        assert not any(run_episode(suite, env, seed, policy="noop", max_steps=20)[0] for seed in range(3)), (
+            task
+        )
+        env.close()
+
+
+def test_start_range_lies_between_the_success_regions():
+    for scene in mp.SCENES.values():
+        lo, hi = scene.joint_range
+        (a_lo, a_hi), (b_lo, b_hi) = (scene.success_at_rest[t] for t in scene.tasks)
+        regions = sorted([(a_lo, a_hi), (b_lo, b_hi)])
+        assert regions[0][1] < lo < hi < regions[1][0], scene.name
+
+
+def test_pair_observations_match_at_reset_and_only_conditioning_differs(suite):
+    n_cond = len(suite.task_names())
+    for pair in mp.DEFAULT_PAIRS:
+        envs = [suite.make_env(t) for t in pair]
+        starts = []
+        for seed in (0, 1, 7):
+            (oa, _), (ob, _) = (e.reset(seed=seed) for e in envs)
+            for o in (oa, ob):
+                assert o["agent_pos"].dtype == np.float32 and o["environment_state"].dtype == np.float32
+            np.testing.assert_array_equal(oa["agent_pos"], ob["agent_pos"])
+            np.testing.assert_array_equal(
+                oa["environment_state"][:-n_cond], ob["environment_state"][:-n_cond]
+            )
+            ca, cb = oa["environment_state"][-n_cond:], ob["environment_state"][-n_cond:]
+            assert not np.array_equal(ca, cb)
+            assert ca[suite.task_names().index(pair[0])] == 1 and cb[suite.task_names().index(pair[1])] == 1
+            starts.append(oa["environment_state"][:-n_cond])
+        # Seeds matter (MetaWorld would otherwise freeze the start) and the same seed repeats exactly.
+        assert not np.allclose(starts[0], starts[1])
+        again, _ = envs[0].reset(seed=0)
+        np.testing.assert_array_equal(again["environment_state"][:-n_cond], starts[0])
+        # The joint sits in the scene's intermediate range, not at a stock (task-revealing) start.
+        lo, hi = mp.TASK_TO_SCENE[pair[0]].joint_range
+        assert all(lo <= s[3] <= hi for s in starts)
+        for e in envs:
+            e.close()
+
+
+def test_env_and_dataset_features_agree(suite):
+    from lerobot.envs.utils import env_to_policy_features
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    cfg = mp.MetaWorldPairsEnv()
+    ds_features = suite.features()
+    from_env = env_to_policy_features(cfg)
+    from_ds = dataset_to_policy_features(ds_features)
+    assert {k: (v.type, v.shape) for k, v in from_env.items()} == {
+        k: (v.type, v.shape) for k, v in from_ds.items()
+    }
+    assert set(from_env) == {"observation.state", "observation.environment_state", "action"}
+    env_dim = ds_features["observation.environment_state"]["shape"][0]
+    assert env_dim == 3 + 1 + 1 + len(mp.DEFAULT_TASKS)
+    assert len(ds_features["observation.environment_state"]["names"]) == env_dim
+    obs, _ = suite.make_env("window-close-v3").reset(seed=3)
+    assert obs["agent_pos"].shape == ds_features["observation.state"]["shape"]
+    assert obs["environment_state"].shape == (env_dim,)
+    # The generator's registry builds the same suite.
+    assert make_suite("metaworld_pairs", tasks=PAIR.split(",")).features()["observation.environment_state"][
+        "shape"
+    ] == (3 + 1 + 1 + 2,)
+
+
+def test_vector_envs_expose_task_text_success_and_horizon_through_wrappers():
+    from lerobot.envs.factory import make_env
+    from lerobot.envs.utils import FreezeAfterEpisodeEnd
+
+    cfg = mp.MetaWorldPairsEnv(task=PAIR, episode_length=5)
+    envs = make_env(cfg, n_envs=2)
+    assert list(envs) == ["metaworld_pairs"] and sorted(envs["metaworld_pairs"]) == [0, 1]
+    for i, vec in envs["metaworld_pairs"].items():
+        assert vec.num_envs == 2
+        assert list(vec.call("task_description")) == [mp.task_description(PAIR.split(",")[i])] * 2
+        assert vec.call("_max_episode_steps")[0] == 5
+        obs, _ = vec.reset(seed=[0, 1])
+        assert obs["environment_state"].shape == (2, 7)
+        for _ in range(5):
+            obs, _, term, trunc, info = vec.step(np.zeros((2, 4), np.float32))
+        assert trunc.all() and not term.any()
+        # SAME_STEP autoreset: the truncating step reports is_success in final_info, where rollout reads it.
+        assert "final_info" in info and list(info["final_info"]["is_success"]) == [False, False]
+        vec.close()
+    # Stacked gymnasium 1.x wrappers (as LeRobot's async path adds) still reach the attribute.
+    wrapped = gym.wrappers.TimeLimit(FreezeAfterEpisodeEnd(mp.MetaWorldPairsGymEnv("drawer-open-v3")), 10)
+    vec = gym.vector.SyncVectorEnv([lambda: wrapped])
+    assert vec.call("task_description") == ("open the drawer",)
+    vec.close()
+
+
+def test_bad_input_names_the_argument_and_the_fix():
+    with pytest.raises(SuiteConfigError, match=r"--env.task.*drawer-opne-v3.*allowed"):
+        mp.MetaWorldPairsEnv(task="drawer-opne-v3,drawer-close-v3")
+    with pytest.raises(SuiteConfigError, match=r"--env.conditioning.*allowed: onehot, language"):
+        mp.MetaWorldPairsEnv(conditioning="bits")
+    with pytest.raises(SuiteConfigError, match="more than once"):
+        mp.MetaWorldPairsSuite(tasks="drawer-open-v3,drawer-open-v3")
+    env = mp.MetaWorldPairsGymEnv("drawer-open-v3")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(4))
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="`action` must have 4 values"):
+        env.step(np.zeros(3))
+
+
+def test_any_metaworld_task_can_be_listed():
+    """A task outside the built-in scenes keeps MetaWorld's own start distribution, seeded by reset."""
+    suite = mp.MetaWorldPairsSuite(tasks="button-press-v3,drawer-open-v3")
+    env = suite.make_env("button-press-v3")
+    a, _ = env.reset(seed=0)
+    b, _ = env.reset(seed=1)
+    assert a["environment_state"].shape == (3 + 1 + 1 + 2,)
+    assert not np.allclose(a["environment_state"][:3], b["environment_state"][:3])
+    ok, _ = run_episode(suite, env, seed=0)
+    assert ok
+    assert suite.task_description("button-press-v3") == "press a button"
+
+
+@pytest.mark.skipif(not language_available(), reason="offline sentence model not installed")
+def test_language_conditioning_appends_the_instruction_embedding():
+    cfg = mp.MetaWorldPairsEnv(task=PAIR, conditioning="language")
+    assert cfg.features["environment_state"].shape == (5 + 384,)
+    suite = mp.MetaWorldPairsSuite(PAIR, conditioning="language")
+    (oa, _), (ob, _) = (suite.make_env(t).reset(seed=2) for t in PAIR.split(","))
+    np.testing.assert_array_equal(oa["environment_state"][:5], ob["environment_state"][:5])
+    ca, cb = oa["environment_state"][5:], ob["environment_state"][5:]
+    assert abs(np.linalg.norm(ca) - 1) < 1e-4 and 0.3 < float(ca @ cb) < 0.999
+
+
+def test_generated_pair_dataset_trains_diffusion_and_evaluates_through_lerobot(tmp_path):
+    import torch
+    from lerobot.configs.types import PipelineFeatureType
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.envs.factory import make_env, make_env_pre_post_processors
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.factory import make_policy, make_pre_post_processors
+    from lerobot.processor import PolicyProcessorPipeline, ProcessorStep, TransitionKey
+    from lerobot.scripts.lerobot_eval import eval_policy_all
+
+    from lerobot_anchors.data.generate import generate_dataset
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    tasks = PAIR.split(",")
+    suite = make_suite("metaworld_pairs", tasks=tasks)
+    report = generate_dataset(
+        suite,
+        tasks,
+        episodes_per_task=3,
+        repo_id="local/mw_pair",
+        root=tmp_path / "ds",
+        seed=0,
+        progress=False,
+    )
+    assert report.complete and [t.successes for t in report.tasks] == [3, 3]
+
+    cfg = DiffusionConfig(
+        n_obs_steps=2, horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(16, 32),
+        diffusion_step_embed_dim=16, num_inference_steps=3, noise_scheduler_type="DDIM", device="cpu",
+    )  # fmt: skip
+    meta = LeRobotDataset("local/mw_pair", root=tmp_path / "ds", video_backend="pyav").meta
+    ds = LeRobotDataset(
+        "local/mw_pair",
+        root=tmp_path / "ds",
+        video_backend="pyav",
+        delta_timestamps=resolve_delta_timestamps(cfg, meta),
+    )
+    assert ds.num_episodes == 6 and set(ds.meta.tasks.index) == {"open the drawer", "close the drawer"}
+    item = ds[0]
+    assert item["observation.environment_state"].shape == (2, 7) and item["action"].shape == (8, 4)
+
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    pre, post = make_pre_post_processors(cfg, dataset_stats=ds.meta.stats)
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=4, shuffle=True)))
+    loss, _ = policy.forward(pre(batch))
+    loss.backward()
+    torch.optim.Adam(policy.parameters(), lr=1e-3).step()
+    assert torch.isfinite(loss)
+
+    class RecordTask(ProcessorStep):
+        """Records the task strings LeRobot's rollout attaches to each observation batch."""
+
+        def __init__(self) -> None:
+            self.seen: list[str] = []
+
+        def __call__(self, transition):
+            self.seen.extend(transition[TransitionKey.COMPLEMENTARY_DATA]["task"])
+            return transition
+
+        def transform_features(self, features: dict[PipelineFeatureType, dict]) -> dict:
+            return features
+
+    env_cfg = mp.MetaWorldPairsEnv(task=PAIR, episode_length=12)
+    envs = make_env(env_cfg, n_envs=2)
+    _, env_post = make_env_pre_post_processors(env_cfg, cfg)
+    recorder = RecordTask()
+    out = eval_policy_all(
+        envs,
+        policy,
+        PolicyProcessorPipeline(steps=[recorder]),
+        env_post,
+        pre,
+        post,
+        n_episodes=2,
+        start_seed=0,
+    )
+    per_task = {t["task_id"]: t["metrics"]["successes"] for t in out["per_task"]}
+    assert sorted(per_task) == [0, 1] and all(len(s) == 2 for s in per_task.values())
+    assert out["overall"]["n_episodes"] == 4
+    assert set(recorder.seen) == {"open the drawer", "close the drawer"}
+
+
+def test_pixel_observations_are_task_agnostic_and_features_match():
+    """Optional RGB view: same picture for both tasks of a pair (MetaWorld's goal site is hidden)."""
+    from lerobot.envs.utils import env_to_policy_features
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
+    suite = mp.MetaWorldPairsSuite(PAIR, obs_type="pixels_agent_pos", render_size=32)
+    try:
+        (oa, _), (ob, _) = (suite.make_env(t).reset(seed=4) for t in PAIR.split(","))
+    except Exception as e:  # no GL backend on this machine
+        pytest.skip(f"MuJoCo cannot render here ({type(e).__name__}: {e}); set MUJOCO_GL=egl")
+    assert oa["pixels"].shape == (32, 32, 3) and oa["pixels"].dtype == np.uint8 and oa["pixels"].std() > 5
+    np.testing.assert_array_equal(oa["pixels"], ob["pixels"])
+    cfg = mp.MetaWorldPairsEnv(task=PAIR, obs_type="pixels_agent_pos", render_size=32)
+    from_env = {k: (v.type, v.shape) for k, v in env_to_policy_features(cfg).items()}
+    from_ds = {k: (v.type, v.shape) for k, v in dataset_to_policy_features(suite.features()).items()}
+    assert from_env == from_ds and from_env["observation.image"][1] == (3, 32, 32)
+
+
+def make_expert_policy(envs: dict[int, gym.vector.SyncVectorEnv]):
+    """The shipped experts as a LeRobot ``PreTrainedPolicy`` for ``eval_policy_all`` (a scripted oracle).
+
+    The task is read from the one-hot conditioning of the observation batch, as a learned policy must;
+    the expert itself reads the privileged MetaWorld state of that task's sub-envs.
+    """
+    import torch
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.pretrained import PreTrainedPolicy
+
+    class ExpertPolicy(PreTrainedPolicy):
+        config_class = DiffusionConfig
+        name = "metaworld_pairs_expert"
+
+        def get_optim_params(self) -> list:
+            return []
+
+        def reset(self) -> None:
+            pass
+
+        def forward(self, batch: dict):  # pragma: no cover - never trained
+            raise NotImplementedError
+
+        def predict_action_chunk(self, batch: dict) -> torch.Tensor:
+            return self.select_action(batch)[:, None]
+
+        def select_action(self, batch: dict) -> torch.Tensor:
+            cond = batch["observation.environment_state"][:, -len(envs) :]
+            (task_id,) = set(cond.argmax(dim=1).tolist())
+            subs = envs[task_id].envs
+            return torch.from_numpy(np.stack([mp.MetaWorldExpert(e.unwrapped.task)(e, None) for e in subs]))
+
+    return ExpertPolicy(DiffusionConfig(device="cpu"))
+
+
+def test_lerobot_eval_counts_expert_successes_per_task():
+    """Success travels env -> VectorEnv info -> LeRobot's rollout -> ``eval_policy_all`` per-task results."""
+    from lerobot.envs.factory import make_env
+    from lerobot.processor import (
+        PolicyProcessorPipeline,
+        policy_action_to_transition,
+        transition_to_policy_action,
+    )
+    from lerobot.scripts.lerobot_eval import eval_policy_all
+
+    envs = make_env(mp.MetaWorldPairsEnv(task="door-lock-v3,door-unlock-v3"), n_envs=2)
+    identity = PolicyProcessorPipeline(steps=[])
+    identity_action = PolicyProcessorPipeline(
+        steps=[], to_transition=policy_action_to_transition, to_output=transition_to_policy_action
+    )
+    policy = make_expert_policy(envs["metaworld_pairs"])
+    out = eval_policy_all(
+        envs, policy, identity, identity, identity, identity_action, n_episodes=2, start_seed=0
+    )
+    per_task = {t["task_id"]: t["metrics"]["successes"] for t in out["per_task"]}
+    assert per_task == {0: [True, True], 1: [True, True]}
+    assert out["overall"]["pc_success"] == 100.0
+
+
+def test_module_import_is_light():
+    """Imported by every LeRobot command through the plugin: MetaWorld/MuJoCo load only when envs are built."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, lerobot_anchors.envs.metaworld_pairs as m\n"
+        "m.MetaWorldPairsEnv(); m.MetaWorldPairsSuite().features()\n"
+        "print(sorted(k for k in ('metaworld', 'mujoco') if k in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]"
