@@ -94,8 +94,9 @@ class GenerateConfig:
             raise GenerateCLIError(f"--suite_options sets {reserved}: use the --{reserved[0]} flag instead.")
 
         # The full task list of the suite, for the error messages.
-        all_tasks = make_suite(self.suite).task_names()
-        tasks = list(self.tasks) or all_tasks
+        probe = make_suite(self.suite)
+        all_tasks = getattr(probe, "allowed_task_names", probe.task_names)()
+        tasks = list(self.tasks) or probe.task_names()
         vocab = list(self.vocabulary) or tasks
         for flag, names in (("--tasks", tasks), ("--vocabulary", vocab)):
             unknown = [t for t in names if t not in all_tasks]
