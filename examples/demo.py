@@ -27,7 +27,9 @@ DEFAULT_TASKS = ["push_left", "push_right", "push_far"]
 def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=Path("outputs/demo"))
-    p.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="fetch_goals task names, in training order")
+    p.add_argument(
+        "--tasks", default=",".join(DEFAULT_TASKS), help="fetch_goals task names, in training order"
+    )
     p.add_argument("--episodes", type=int, default=50, help="expert demos per task")
     p.add_argument("--steps", type=int, default=1000, help="training steps per task")
     p.add_argument("--batch_size", type=int, default=64)
@@ -56,21 +58,36 @@ def main(argv=None) -> int:
     suite = make_suite("fetch_goals", tasks=tasks)
     if not (data_root / "meta" / "info.json").exists():
         print(f"[demo] generating {args.episodes} expert demos per task for {tasks} ...", flush=True)
-        generate_dataset(suite, tasks, episodes_per_task=args.episodes, repo_id="local/fetch_goals_demo",
-                         root=data_root, seed=0)
+        generate_dataset(
+            suite,
+            tasks,
+            episodes_per_task=args.episodes,
+            repo_id="local/fetch_goals_demo",
+            root=data_root,
+            seed=0,
+        )
     descriptions = [suite.task_description(t) for t in tasks]
 
     common = [
-        "--dataset.repo_id=local/fetch_goals_demo", f"--dataset.root={data_root}", *CPU_POLICY,
+        "--dataset.repo_id=local/fetch_goals_demo",
+        f"--dataset.root={data_root}",
+        *CPU_POLICY,
         f"--policy.optimizer_lr={args.lr}",
-        "--env.type=fetch_goals", f"--env.task={','.join(tasks)}",
+        "--env.type=fetch_goals",
+        f"--env.task={','.join(tasks)}",
         f"--continual.tasks=[{','.join(descriptions)}]",
-        f"--continual.steps_per_task={args.steps}", f"--batch_size={args.batch_size}",
-        f"--continual.buffer.budget={args.budget}", "--continual.buffer.unit=fraction",
-        f"--continual.replay_share={args.replay_share}", f"--continual.miner.anchor_share={args.anchor_share}",
-        f"--continual.eval.n_episodes={args.eval_episodes}", "--continual.eval.batch_size=10",
+        f"--continual.steps_per_task={args.steps}",
+        f"--batch_size={args.batch_size}",
+        f"--continual.buffer.budget={args.budget}",
+        "--continual.buffer.unit=fraction",
+        f"--continual.replay_share={args.replay_share}",
+        f"--continual.miner.anchor_share={args.anchor_share}",
+        f"--continual.eval.n_episodes={args.eval_episodes}",
+        "--continual.eval.batch_size=10",
         "--continual.heldout_episodes=2" if not args.quick else "--continual.heldout_episodes=1",
-        f"--seed={args.seed}", "--log_freq=200", "--num_workers=0",
+        f"--seed={args.seed}",
+        "--log_freq=200",
+        "--num_workers=0",
     ]
     jobs = [
         Job("RandER", out / "runs" / "random", [*common, "--continual.sampler=random"]),
@@ -78,15 +95,20 @@ def main(argv=None) -> int:
     ]
     codes = run_jobs(jobs, parallel=2, log_dir=out / "logs")
     if any(codes.values()):
-        print(f"[demo] a run failed: {codes}; see {out / 'logs'}. Rerun this command to resume.", file=sys.stderr)
+        print(
+            f"[demo] a run failed: {codes}; see {out / 'logs'}. Rerun this command to resume.",
+            file=sys.stderr,
+        )
         return 1
 
     runs = {j.name: load_run(j.out_dir) for j in jobs}
     print(report(runs, tasks, top_n=min(2, len(tasks) - 1)))
     print(f"\n[demo] total wall time {time.time() - t_start:.0f} s")
     for j in jobs:
-        print(f"[demo] {j.name}: plots in {j.out_dir / 'continual' / 'plots'}, "
-              f"checkpoints in {j.out_dir / 'checkpoints'}")
+        print(
+            f"[demo] {j.name}: plots in {j.out_dir / 'continual' / 'plots'}, "
+            f"checkpoints in {j.out_dir / 'checkpoints'}"
+        )
     summary = {name: r["metrics"] | {"success_matrix": r["c"].tolist()} for name, r in runs.items()}
     (out / "demo_results.json").write_text(json.dumps(summary, indent=2, default=str))
     print(f"[demo] results: {out / 'demo_results.json'}")
@@ -100,21 +122,33 @@ def report(runs: dict, tasks: list[str], top_n: int = 2) -> str:
         lines.append(format_matrix(r["c"], tasks))
     ref = runs["RandER"]["c"]
     d = pairwise_delta(ref)
-    pairs = sorted(((d[i, j], i, j) for i in range(len(tasks)) for j in range(len(tasks)) if j > i), reverse=True)
+    pairs = sorted(
+        ((d[i, j], i, j) for i in range(len(tasks)) for j in range(len(tasks)) if j > i), reverse=True
+    )
     pairs = pairs[:top_n]
     lines.append("\n== metrics ==")
     header = f"{'':<28}" + "".join(f"{n:>12}" for n in runs)
     lines.append(header)
-    for key, label in (("fwt", "FWT (higher better)"), ("nbt", "NBT (lower better)"), ("auc", "AUC (higher better)")):
-        lines.append(f"{label:<28}" + "".join(f"{r['metrics'].get(key, float('nan')):>12.3f}" for r in runs.values()))
+    for key, label in (
+        ("fwt", "FWT (higher better)"),
+        ("nbt", "NBT (lower better)"),
+        ("auc", "AUC (higher better)"),
+    ):
+        lines.append(
+            f"{label:<28}" + "".join(f"{r['metrics'].get(key, float('nan')):>12.3f}" for r in runs.values())
+        )
     for _, i, j in pairs:
         label = f"Δ {tasks[i]} after {tasks[j]}"
         vals = "".join(f"{pairwise_delta(r['c'])[i, j]:>12.3f}" for r in runs.values())
         lines.append(f"{label[:28]:<28}{vals}")
     if pairs:
-        mean = {n: float(np.mean([pairwise_delta(r["c"])[i, j] for _, i, j in pairs])) for n, r in runs.items()}
+        mean = {
+            n: float(np.mean([pairwise_delta(r["c"])[i, j] for _, i, j in pairs])) for n, r in runs.items()
+        }
         lines.append(f"{'conflict forgetting (mean Δ)':<28}" + "".join(f"{v:>12.3f}" for v in mean.values()))
-        lines.append("(Δ = success drop of the old task when the new task is trained; pairs = RandER's worst)")
+        lines.append(
+            "(Δ = success drop of the old task when the new task is trained; pairs = RandER's worst)"
+        )
     return "\n".join(lines)
 
 

@@ -17,7 +17,12 @@ TINY_TASKS = ["reach the left target", "reach the right target", "reach the far 
 
 
 def make_lowdim_dataset(
-    root: Path, repo_id: str = "local/tiny", tasks=TINY_TASKS, episodes_per_task: int = 4, length: int = 30, seed=0
+    root: Path,
+    repo_id: str = "local/tiny",
+    tasks=TINY_TASKS,
+    episodes_per_task: int = 4,
+    length: int = 30,
+    seed=0,
 ):
     """A real LeRobot v3 dataset: state (4), env state (6), action (2); each task pushes the action one way."""
     from lerobot.datasets import LeRobotDataset
@@ -29,7 +34,10 @@ def make_lowdim_dataset(
     }
     ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
     rng = np.random.default_rng(seed)
-    directions = {t: np.array([np.cos(a), np.sin(a)], np.float32) for t, a in zip(tasks, np.linspace(0, np.pi, len(tasks)))}
+    directions = {
+        t: np.array([np.cos(a), np.sin(a)], np.float32)
+        for t, a in zip(tasks, np.linspace(0, np.pi, len(tasks)))
+    }
     for ep in range(episodes_per_task * len(tasks)):
         task = tasks[ep % len(tasks)]
         pos = rng.normal(size=2).astype(np.float32) * 0.1
@@ -38,7 +46,9 @@ def make_lowdim_dataset(
             ds.add_frame(
                 {
                     "observation.state": np.concatenate([pos, act]).astype(np.float32),
-                    "observation.environment_state": np.concatenate([pos, -pos, [0.0, 1.0]]).astype(np.float32),
+                    "observation.environment_state": np.concatenate([pos, -pos, [0.0, 1.0]]).astype(
+                        np.float32
+                    ),
                     "action": act,
                     "task": task,
                 }

@@ -48,18 +48,36 @@ def test_plugin_is_discovered_by_lerobot():
 def test_lerobot_train_help_lists_continual_flags():
     out = run([str(BIN / "lerobot-train"), "--help"])
     assert out.returncode == 0, out.stderr[-2000:]
-    for flag in ("--continual.sampler", "--continual.tasks", "--continual.buffer.budget",
-                 "--continual.buffer.unit", "--continual.replay_share", "--continual.miner.anchor_share",
-                 "--continual.eval.n_episodes", "--continual.steps_per_task"):
+    for flag in (
+        "--continual.sampler",
+        "--continual.tasks",
+        "--continual.buffer.budget",
+        "--continual.buffer.unit",
+        "--continual.replay_share",
+        "--continual.miner.anchor_share",
+        "--continual.eval.n_episodes",
+        "--continual.steps_per_task",
+    ):
         assert flag in out.stdout, flag
 
 
 def test_stock_lerobot_train_is_untouched(tiny_dataset, tmp_path):
     repo_id, root = tiny_dataset
     out_dir = tmp_path / "stock"
-    out = run([str(BIN / "lerobot-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
-               *TINY_POLICY, "--steps=2", "--batch_size=4", "--num_workers=0", "--save_freq=2",
-               "--log_freq=1", f"--output_dir={out_dir}"])
+    out = run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            *TINY_POLICY,
+            "--steps=2",
+            "--batch_size=4",
+            "--num_workers=0",
+            "--save_freq=2",
+            "--log_freq=1",
+            f"--output_dir={out_dir}",
+        ]
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     cfg_file = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     cfg = json.loads(cfg_file.read_text())
@@ -78,23 +96,42 @@ def test_stock_lerobot_train_is_untouched(tiny_dataset, tmp_path):
 
 BAD = [
     (["--continual.sampler=bogus"], "--continual.sampler='bogus'", "anchor"),
-    (["--continual.sampler=anchor", "--continual.replay_share=1.5"], "--continual.replay_share=1.5", "(0, 1]"),
+    (
+        ["--continual.sampler=anchor", "--continual.replay_share=1.5"],
+        "--continual.replay_share=1.5",
+        "(0, 1]",
+    ),
     (["--continual.sampler=anchor", "--continual.replay_share=0"], "--continual.replay_share=0", "(0, 1]"),
     (["--continual.sampler=random", "--continual.buffer.budget=-3"], "--continual.buffer.budget=-3", ">= 0"),
     (["--continual.sampler=random", "--continual.tasks=[]"], "--continual.tasks is empty", "task strings"),
-    (["--continual.sampler=random", "--continual.tasks=[reach the left target,fly to the moon]"],
-     "fly to the moon", "reach the right target"),
+    (
+        ["--continual.sampler=random", "--continual.tasks=[reach the left target,fly to the moon]"],
+        "fly to the moon",
+        "reach the right target",
+    ),
 ]
 
 
 @pytest.mark.parametrize("flags,needle,allowed", BAD, ids=[b[1][:30] for b in BAD])
 def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle, allowed):
     repo_id, root = tiny_dataset
-    base_tasks = [] if any(f.startswith("--continual.tasks") for f in flags) else [
-        "--continual.tasks=[reach the left target,reach the right target]"]
-    out = run([str(BIN / "lerobot-continual-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
-               *TINY_POLICY, *flags, *base_tasks, "--continual.eval.enable=false",
-               f"--output_dir={tmp_path / 'bad'}"])
+    base_tasks = (
+        []
+        if any(f.startswith("--continual.tasks") for f in flags)
+        else ["--continual.tasks=[reach the left target,reach the right target]"]
+    )
+    out = run(
+        [
+            str(BIN / "lerobot-continual-train"),
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            *TINY_POLICY,
+            *flags,
+            *base_tasks,
+            "--continual.eval.enable=false",
+            f"--output_dir={tmp_path / 'bad'}",
+        ]
+    )
     assert out.returncode == 2, out.stderr[-3000:]
     assert needle in out.stderr and allowed in out.stderr, out.stderr[-2000:]
     assert not (tmp_path / "bad" / "checkpoints").exists()  # refused before any training
@@ -103,8 +140,16 @@ def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle,
 def test_lerobot_train_routes_continual_flags(tiny_dataset, tmp_path):
     """``lerobot-train --continual.sampler=...`` reaches the continual trainer (here: its validation)."""
     repo_id, root = tiny_dataset
-    out = run([str(BIN / "lerobot-train"), f"--dataset.repo_id={repo_id}", f"--dataset.root={root}",
-               *TINY_POLICY, "--continual.sampler=nonsense", "--continual.tasks=[reach the left target]",
-               f"--output_dir={tmp_path / 'x'}"])
+    out = run(
+        [
+            str(BIN / "lerobot-train"),
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            *TINY_POLICY,
+            "--continual.sampler=nonsense",
+            "--continual.tasks=[reach the left target]",
+            f"--output_dir={tmp_path / 'x'}",
+        ]
+    )
     assert out.returncode == 2
     assert "--continual.sampler='nonsense'" in out.stderr

@@ -16,13 +16,25 @@ from lerobot_anchors.eval.metrics import all_metrics
 from lerobot_anchors.samplers import BufferManifest
 
 BIN = Path(sys.executable).parent
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
+ENV = {
+    **os.environ,
+    "OMP_NUM_THREADS": "1",
+    "HF_HUB_OFFLINE": "1",
+    "WANDB_MODE": "disabled",
+    "MUJOCO_GL": "egl",
+}
 SHORT = ["push_left", "push_right", "push_far"]
 TASKS = ["push the block to the left", "push the block to the right", "push the block away from the robot"]
 POLICY = [
-    "--policy.type=diffusion", "--policy.device=cpu", "--policy.push_to_hub=false",
-    "--policy.horizon=8", "--policy.n_action_steps=4", "--policy.drop_n_last_frames=3",
-    "--policy.down_dims=[16,32]", "--policy.diffusion_step_embed_dim=16", "--policy.num_inference_steps=4",
+    "--policy.type=diffusion",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--policy.horizon=8",
+    "--policy.n_action_steps=4",
+    "--policy.drop_n_last_frames=3",
+    "--policy.down_dims=[16,32]",
+    "--policy.diffusion_step_embed_dim=16",
+    "--policy.num_inference_steps=4",
     "--policy.noise_scheduler_type=DDIM",
 ]
 
@@ -33,8 +45,15 @@ def fetch_dataset(tmp_path_factory) -> tuple[str, Path]:
     from lerobot_anchors.envs.common import make_suite
 
     root = tmp_path_factory.mktemp("fetch") / "fg"
-    generate_dataset(make_suite("fetch_goals", tasks=SHORT), SHORT, episodes_per_task=4, repo_id="local/fg",
-                     root=root, seed=0, progress=False)
+    generate_dataset(
+        make_suite("fetch_goals", tasks=SHORT),
+        SHORT,
+        episodes_per_task=4,
+        repo_id="local/fg",
+        root=root,
+        seed=0,
+        progress=False,
+    )
     return "local/fg", root
 
 
@@ -42,12 +61,23 @@ def continual_args(dataset, out: Path, sampler="anchor", n_tasks=3, steps=6, ext
     repo_id, root = dataset
     tasks = ",".join(TASKS[:n_tasks])
     return [
-        f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", *POLICY,
-        "--env.type=fetch_goals", f"--env.task={','.join(SHORT)}",
-        f"--continual.sampler={sampler}", f"--continual.tasks=[{tasks}]",
-        f"--continual.steps_per_task={steps}", "--continual.eval.n_episodes=2", "--continual.eval.batch_size=2",
-        "--continual.buffer.budget=0.3", "--continual.miner.k=3", "--batch_size=8", "--log_freq=0",
-        "--seed=7", f"--output_dir={out}", *extra,
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        *POLICY,
+        "--env.type=fetch_goals",
+        f"--env.task={','.join(SHORT)}",
+        f"--continual.sampler={sampler}",
+        f"--continual.tasks=[{tasks}]",
+        f"--continual.steps_per_task={steps}",
+        "--continual.eval.n_episodes=2",
+        "--continual.eval.batch_size=2",
+        "--continual.buffer.budget=0.3",
+        "--continual.miner.k=3",
+        "--batch_size=8",
+        "--log_freq=0",
+        "--seed=7",
+        f"--output_dir={out}",
+        *extra,
     ]
 
 
@@ -78,7 +108,9 @@ def test_lerobot_train_continual_anchor_end_to_end(fetch_dataset, tmp_path):
     for j in range(3):  # after task j every seen task i <= j was evaluated, the rest not
         assert not np.isnan(c[: j + 1, j]).any() and np.isnan(c[j + 1 :, j]).all()
     assert ((c[~np.isnan(c)] >= 0) & (c[~np.isnan(c)] <= 1)).all()
-    loss = np.array([[np.nan if v is None else v for v in row] for row in read(cdir / "loss_matrix.json")["matrix"]])
+    loss = np.array(
+        [[np.nan if v is None else v for v in row] for row in read(cdir / "loss_matrix.json")["matrix"]]
+    )
     assert loss.shape == (3, 3) and np.isfinite(np.diag(loss)).all()
 
     metrics = read(cdir / "metrics.json")
@@ -111,9 +143,19 @@ def test_lerobot_train_continual_anchor_end_to_end(fetch_dataset, tmp_path):
 
     # every task's checkpoint is a normal LeRobot checkpoint that lerobot-eval loads
     last = out / "checkpoints" / "last" / "pretrained_model"
-    ev = run([str(BIN / "lerobot-eval"), f"--policy.path={last}", "--env.type=fetch_goals",
-              f"--env.task={','.join(SHORT)}", "--eval.n_episodes=1", "--eval.batch_size=1", "--eval.use_async_envs=false",
-              f"--output_dir={tmp_path / 'eval'}", "--policy.device=cpu"])
+    ev = run(
+        [
+            str(BIN / "lerobot-eval"),
+            f"--policy.path={last}",
+            "--env.type=fetch_goals",
+            f"--env.task={','.join(SHORT)}",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--eval.use_async_envs=false",
+            f"--output_dir={tmp_path / 'eval'}",
+            "--policy.device=cpu",
+        ]
+    )
     assert ev.returncode == 0, ev.stderr[-3000:]
 
 
@@ -158,8 +200,13 @@ def test_kill_and_resume_matches_uninterrupted_run(fetch_dataset, tmp_path):
 def test_two_process_ddp_run_has_rank_identical_manifests(fetch_dataset, tmp_path):
     out = tmp_path / "ddp"
     torchrun = BIN / "torchrun"
-    cmd = [str(torchrun), "--standalone", "--nproc_per_node=2", str(BIN / "lerobot-continual-train"),
-           *continual_args(fetch_dataset, out, n_tasks=2, steps=4)]
+    cmd = [
+        str(torchrun),
+        "--standalone",
+        "--nproc_per_node=2",
+        str(BIN / "lerobot-continual-train"),
+        *continual_args(fetch_dataset, out, n_tasks=2, steps=4),
+    ]
     res = run(cmd, timeout=900)
     assert res.returncode == 0, res.stderr[-5000:]
     for d in task_dirs(out):

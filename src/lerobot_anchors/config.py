@@ -111,10 +111,13 @@ class MinerConfig:
     k: int = 10
     # Old latents used for step-1 quantiles; above this, a seeded reference subsample is used.
     reference_size: int = 20_000
-    # Cap on frames encoded per side (old / new) to bound mining time; 0 = all frames.
+    # Cap on the new-task frames probed for action disagreement (the costly part); 0 = all frames.
     max_frames: int = 0
     # Batch size for latent encoding and the denoise probe.
     batch_size: int = 256
+    # Also mine with samplers that do not need it (random, fixed, ...), to report the anchor
+    # concentration of their buffers (Appendix B.5) in each task's buffer_stats.json and metrics.json.
+    measure_concentration: bool = False
 
     def validate(self) -> None:
         _check_share("continual.miner.anchor_share", self.anchor_share)
@@ -197,7 +200,9 @@ class ContinualConfig:
             )
         if len(set(self.tasks)) != len(self.tasks):
             dup = sorted({t for t in self.tasks if self.tasks.count(t) > 1})
-            raise ContinualConfigError(f"--continual.tasks lists {dup} more than once; each task appears once.")
+            raise ContinualConfigError(
+                f"--continual.tasks lists {dup} more than once; each task appears once."
+            )
         _check_share("continual.replay_share", self.replay_share)
         _check_share("continual.warmup_share", self.warmup_share, allow_zero=True)
         if self.steps_per_task < 1:
@@ -207,7 +212,9 @@ class ContinualConfig:
                 f"--continual.epochs_per_task={self.epochs_per_task!r} must be > 0 (or unset to use steps)."
             )
         if self.heldout_episodes < 0:
-            raise ContinualConfigError(f"--continual.heldout_episodes={self.heldout_episodes!r} must be >= 0.")
+            raise ContinualConfigError(
+                f"--continual.heldout_episodes={self.heldout_episodes!r} must be >= 0."
+            )
         if self.save_freq < 0:
             raise ContinualConfigError(f"--continual.save_freq={self.save_freq!r} must be >= 0.")
         if self.mir_candidates < 1 or self.gss_pool < 1:

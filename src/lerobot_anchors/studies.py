@@ -86,8 +86,14 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int = 2, log_dir: Path | None = N
     if not pending:
         return codes
     running: list[tuple[Job, subprocess.Popen, float]] = []
-    env_base = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_MODE": "disabled",
-                "HF_HUB_OFFLINE": "1", "TQDM_DISABLE": "1"}
+    env_base = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "WANDB_MODE": "disabled",
+        "HF_HUB_OFFLINE": "1",
+        "TQDM_DISABLE": "1",
+    }
     env_base.setdefault("MUJOCO_GL", "egl")
     while pending or running:
         while pending and len(running) < parallel:
@@ -133,5 +139,5 @@ def format_matrix(c: np.ndarray, tasks: Sequence[str], width: int = 18) -> str:
     lines = [head]
     for i, t in enumerate(tasks):
         cells = "".join(f"{'-' if np.isnan(v) else f'{v:.2f}':>10}" for v in c[i])
-        lines.append(f"{t[:width - 1]:<{width}}{cells}")
+        lines.append(f"{t[: width - 1]:<{width}}{cells}")
     return "\n".join(lines)

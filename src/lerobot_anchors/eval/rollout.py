@@ -107,6 +107,8 @@ def evaluate_tasks(
     for entry in info["per_task"]:
         task = wanted[(entry["task_group"], entry["task_id"])]
         successes = [bool(s) for s in entry["metrics"]["successes"]]
-        results[task] = {"success": float(np.mean(successes)) if successes else float("nan"),
-                         "successes": successes}
+        results[task] = {
+            "success": float(np.mean(successes)) if successes else float("nan"),
+            "successes": successes,
+        }
     return results

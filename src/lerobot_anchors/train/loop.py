@@ -231,7 +231,9 @@ def _inject_resume_config_path(cfg) -> None:
     if not cfg.resume or parser.parse_arg("config_path"):
         return
     if cfg.output_dir is None:
-        raise ContinualConfigError("--resume=true needs --output_dir=<the run's directory> (or --config_path).")
+        raise ContinualConfigError(
+            "--resume=true needs --output_dir=<the run's directory> (or --config_path)."
+        )
     last = Path(cfg.output_dir) / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     if last.is_file():
         sys.argv.append(f"--config_path={last}")
@@ -284,6 +286,8 @@ class ContinualRun:
         self.accelerator = accelerator or _make_accelerator(cfg)
         init_logging(accelerator=self.accelerator)
         self.is_main = self.accelerator.is_main_process
+        # Bars on an interactive terminal only: in log files (studies) they drown the log lines.
+        self.show_progress = self.is_main and sys.stderr.isatty() and os.environ.get("TQDM_DISABLE") != "1"
         self.out = Path(cfg.output_dir)
         self.cdir = self.out / CONTINUAL_DIR
         self.seed = cfg.seed if cfg.seed is not None else 0
@@ -371,7 +375,11 @@ class ContinualRun:
             self.state.save(self.state_path)
             logging.info(
                 "Continual run: %d tasks %s, sampler=%s, %d steps/task, output %s",
-                self.n_tasks, self.order, cc.sampler, self.steps_per_task, self.out,
+                self.n_tasks,
+                self.order,
+                cc.sampler,
+                self.steps_per_task,
+                self.out,
             )
 
     # -- helpers ------------------------------------------------------------------------------------
@@ -416,15 +424,18 @@ class ContinualRun:
             return BufferManifest.load(path)  # resume: the buffer pi^{n-1} built, not a new one
         if n == 0 or not cc.uses_replay:
             manifest = build_manifest(
-                "none", self.past_data(max(n, 1)) if n else _empty_past(), Budget(0, "frames"),
-                seed=self.seed, task_index=n,
+                "none",
+                self.past_data(max(n, 1)) if n else _empty_past(),
+                Budget(0, "frames"),
+                seed=self.seed,
+                task_index=n,
             )
         elif cc.buffer.source:
             manifest = self._manifest_from_source(n)
         else:
             past = self.past_data(n)
             mining = None
-            if cc.needs_miner:
+            if cc.needs_miner or cc.miner.measure_concentration:
                 mining = self.mine(n, past)
             manifest = build_manifest(
                 cc.sampler,
@@ -433,17 +444,29 @@ class ContinualRun:
                 seed=self.seed,
                 task_index=n,
                 previous=previous,
-                mining=mining,
+                mining=mining if cc.needs_miner else None,
                 anchor_share=cc.miner.anchor_share,
                 removal_share=cc.miner.removal_share,
                 total_tasks=self.n_tasks,
             )
+            if mining is not None and self.is_main:
+                self._write_buffer_stats(n, manifest, past, mining)
         if self.is_main:
             manifest.save(path)
             if cc.buffer.push_to_hub and len(manifest) > 0:
                 self._push_buffer(n, manifest)
         self._record_rank_digest(n, manifest)
         return manifest
+
+    def _write_buffer_stats(self, n: int, manifest, past, mining) -> None:
+        """Anchor concentration of the buffer (Appendix B.5) against pi^{n-1}'s own anchors."""
+        from lerobot_anchors.eval.metrics import anchor_concentration
+
+        conc = anchor_concentration(manifest.indices, past.indices, mining.scores) if len(manifest) else float("nan")
+        atomic_write_json(
+            self.task_dir(n) / "buffer_stats.json",
+            {"task_index": n, "size": len(manifest), "counts": manifest.counts(), "anchor_concentration": conc},
+        )
 
     def _record_rank_digest(self, n: int, manifest) -> None:
         import hashlib
@@ -491,8 +514,13 @@ class ContinualRun:
         root = self.task_dir(n) / "buffer_dataset"
         if not root.exists():
             export_buffer(
-                self.lerobot_datasets, manifest.indices, reasons=manifest.reasons, scores=manifest.scores,
-                repo_id=repo_id, root=root, provenance=self._provenance(n),
+                self.lerobot_datasets,
+                manifest.indices,
+                reasons=manifest.reasons,
+                scores=manifest.scores,
+                repo_id=repo_id,
+                root=root,
+                provenance=self._provenance(n),
             )
         push_buffer(root, repo_id)
 
@@ -500,7 +528,9 @@ class ContinualRun:
         import lerobot_anchors
 
         return {
-            "sources": [{"repo_id": s.repo_id, "root": str(s.root) if s.root else None} for s in self.sources],
+            "sources": [
+                {"repo_id": s.repo_id, "root": str(s.root) if s.root else None} for s in self.sources
+            ],
             "task_index": n,
             "task": self.order[n],
             "sampler": self.cfg.continual.sampler,
@@ -514,38 +544,36 @@ class ContinualRun:
     # -- mining -------------------------------------------------------------------------------------
 
     def encode(self, indices: np.ndarray, *, level: float | None, seed: int) -> dict[str, np.ndarray]:
-        """Latents (and disagreement) for ``indices``, sharded over ranks and gathered (same everywhere)."""
+        """Latents (and disagreement) for ``indices``, sharded over ranks and gathered (same everywhere).
+
+        Each frame's denoise noise is seeded by (seed, frame index), so the result does not depend on
+        the batch size or the number of processes.
+        """
         from accelerate.utils import gather_object
 
         from lerobot_anchors.adapters import make_adapter
+        from lerobot_anchors.adapters.encode import encode_frames
 
-        adapter = make_adapter(self.unwrapped)
         world, rank = self.accelerator.num_processes, self.accelerator.process_index
-        mine = np.arange(len(indices))[rank::world]
-        lat, dis = [], []
-        bs = self.cfg.continual.miner.batch_size
-        gen = torch.Generator(device=adapter.device)
-        for b, start in enumerate(range(0, len(mine), bs)):
-            pos = mine[start : start + bs]
-            batch = self.batch_from_indices(indices[pos])
-            lat.append(adapter.encode(batch).float().cpu().numpy())
-            if level is not None:
-                gen.manual_seed(_task_seed(seed, int(pos[0]), 7))
-                dis.append(adapter.action_disagreement(batch, level, generator=gen).float().cpu().numpy())
-        local = {
-            "pos": mine,
-            "lat": np.concatenate(lat) if lat else np.zeros((0, 0), np.float32),
-            "dis": np.concatenate(dis) if dis else np.zeros(0, np.float32),
-        }
+        local = encode_frames(
+            make_adapter(self.unwrapped),
+            self.data,
+            np.asarray(indices, dtype=np.int64),
+            preprocessor=self.preprocessor,
+            batch_size=self.cfg.continual.miner.batch_size,
+            level=level,
+            generator_seed=seed,
+            shard=(rank, world),
+            progress=self.show_progress,
+        )
         parts = gather_object([local]) if world > 1 else [local]
-        order = np.concatenate([p["pos"] for p in parts])
-        latents = np.concatenate([p["lat"] for p in parts if len(p["pos"])])
-        out = {"latents": np.empty_like(latents)}
-        out["latents"][order] = latents
-        if level is not None:
-            d = np.concatenate([p["dis"] for p in parts if len(p["pos"])])
-            out["disagreement"] = np.empty_like(d)
-            out["disagreement"][order] = d
+        out: dict[str, np.ndarray] = {}
+        for key in ("latents", "disagreement") if level is not None else ("latents",):
+            rows = [p for p in parts if len(p["positions"])]
+            full = np.empty((len(indices), *rows[0][key].shape[1:]), dtype=rows[0][key].dtype)
+            for p in rows:
+                full[p["positions"]] = p[key]
+            out[key] = full
         return out
 
     def mine(self, n: int, past):
@@ -578,7 +606,7 @@ class ContinualRun:
             k=mc.k,
             reference_size=mc.reference_size,
             seed=_task_seed(self.seed, n, 3),
-            progress=self.is_main,
+            progress=self.show_progress,
         )
         if self.is_main:
             self._write_mining_report(n, past, new, old_enc, new_enc, result, time.perf_counter() - t0)
@@ -676,7 +704,9 @@ class ContinualRun:
             start_step_ckpt, optimizer, scheduler = load_training_state(resume_ckpt, optimizer, scheduler)
         else:
             set_seed(_task_seed(self.seed, n, 1))
-        optimizer, scheduler = acc.prepare(optimizer, scheduler) if scheduler else (acc.prepare(optimizer), None)
+        optimizer, scheduler = (
+            acc.prepare(optimizer, scheduler) if scheduler else (acc.prepare(optimizer), None)
+        )
 
         frames = self.frames[self.order[n]]
         world, rank = acc.num_processes, acc.process_index
@@ -698,12 +728,22 @@ class ContinualRun:
             "dataloading_s": AverageMeter("data_s", ":.3f", reduction="max"),
         }
         tracker = MetricsTracker(
-            cfg.batch_size, len(frames.train_all), frames.num_episodes, meters,
-            initial_step=start_step, accelerator=acc,
+            cfg.batch_size,
+            len(frames.train_all),
+            frames.num_episodes,
+            meters,
+            initial_step=start_step,
+            accelerator=acc,
         )
         step = start_step
-        bar = tqdm(total=self.steps_per_task, initial=start_step, desc=f"task {n} {self.order[n][:30]}",
-                   unit="step", disable=not self.is_main, leave=False)
+        bar = tqdm(
+            total=self.steps_per_task,
+            initial=start_step,
+            desc=f"task {n} {self.order[n][:30]}",
+            unit="step",
+            disable=not self.show_progress,
+            leave=False,
+        )
         self.policy.train()
         it = iter(sampler)
         for b, indices in enumerate(it):
@@ -713,8 +753,13 @@ class ContinualRun:
             batch = self.batch_from_indices(indices)
             tracker.dataloading_s = time.perf_counter() - t0
             tracker, _ = update_policy(
-                tracker, self.policy, batch, optimizer, cfg.optimizer.grad_clip_norm,
-                accelerator=acc, lr_scheduler=scheduler,
+                tracker,
+                self.policy,
+                batch,
+                optimizer,
+                cfg.optimizer.grad_clip_norm,
+                accelerator=acc,
+                lr_scheduler=scheduler,
             )
             step += 1
             tracker.step()
@@ -736,21 +781,36 @@ class ContinualRun:
         acc.wait_for_everyone()
 
     def save(self, n: int, step_in_task: int, optimizer, scheduler) -> None:
-        from lerobot.common.train_utils import get_step_checkpoint_dir, save_checkpoint, update_last_checkpoint
+        from lerobot.common.train_utils import (
+            get_step_checkpoint_dir,
+            save_checkpoint,
+            update_last_checkpoint,
+        )
 
         global_step = self.state.global_step + step_in_task
         if self.is_main:
             ckpt = get_step_checkpoint_dir(self.out, self.cfg.steps, global_step)
             save_checkpoint(
-                checkpoint_dir=ckpt, step=global_step, cfg=self.cfg, policy=self.unwrapped,
-                optimizer=optimizer, scheduler=scheduler, preprocessor=self.preprocessor,
-                postprocessor=self.postprocessor, num_processes=self.accelerator.num_processes,
+                checkpoint_dir=ckpt,
+                step=global_step,
+                cfg=self.cfg,
+                policy=self.unwrapped,
+                optimizer=optimizer,
+                scheduler=scheduler,
+                preprocessor=self.preprocessor,
+                postprocessor=self.postprocessor,
+                num_processes=self.accelerator.num_processes,
                 batch_size=self.cfg.batch_size,
             )
             atomic_write_json(
                 ckpt / "training_state" / CKPT_STATE_FILE,
-                {"task_index": n, "task": self.order[n], "step_in_task": step_in_task,
-                 "steps_per_task": self.steps_per_task, "global_step": global_step},
+                {
+                    "task_index": n,
+                    "task": self.order[n],
+                    "step_in_task": step_in_task,
+                    "steps_per_task": self.steps_per_task,
+                    "global_step": global_step,
+                },
             )
             update_last_checkpoint(ckpt)
         self.accelerator.wait_for_everyone()
@@ -767,16 +827,24 @@ class ContinualRun:
 
                 t0 = time.perf_counter()
                 succ = evaluate_tasks(
-                    self.unwrapped, self.cfg.env, self.cfg.policy, list(seen), self.env_tasks,
-                    preprocessor=self.preprocessor, postprocessor=self.postprocessor,
-                    n_episodes=cc.eval.n_episodes, batch_size=cc.eval.batch_size, seed=cc.eval.seed,
+                    self.unwrapped,
+                    self.cfg.env,
+                    self.cfg.policy,
+                    list(seen),
+                    self.env_tasks,
+                    preprocessor=self.preprocessor,
+                    postprocessor=self.postprocessor,
+                    n_episodes=cc.eval.n_episodes,
+                    batch_size=cc.eval.batch_size,
+                    seed=cc.eval.seed,
                 )
                 for task, r in succ.items():
                     self.state.success[self.order.index(task)][n] = r["success"]
                 results["success"] = succ
                 results["eval_s"] = time.perf_counter() - t0
-                logging.info("after task %d: success %s", n,
-                             {t[:25]: round(r["success"], 3) for t, r in succ.items()})
+                logging.info(
+                    "after task %d: success %s", n, {t[:25]: round(r["success"], 3) for t, r in succ.items()}
+                )
             if cc.eval.heldout_loss:
                 losses = self.heldout_losses(seen)
                 for task, v in losses.items():
@@ -821,19 +889,33 @@ class ContinualRun:
         c = self.state.matrix("success")
         done = sum(self.state.evaluated)
         atomic_write_json(self.cdir / "success_matrix.json", {"tasks": self.order, "matrix": c})
-        atomic_write_json(self.cdir / "loss_matrix.json", {"tasks": self.order, "matrix": self.state.matrix("loss")})
+        atomic_write_json(
+            self.cdir / "loss_matrix.json", {"tasks": self.order, "matrix": self.state.matrix("loss")}
+        )
         if done == 0:
             return
         sub = c[:done, :done]
         metrics = {"tasks_evaluated": done, "complete": done == self.n_tasks}
         if self.cfg.continual.eval.enable and not np.isnan(np.diag(sub)).any():
             metrics.update(all_metrics(sub, self.order[:done]))
+        concs = []
+        for n in range(1, done):
+            stats = self.task_dir(n) / "buffer_stats.json"
+            if stats.exists():
+                concs.append(read_json(stats)["anchor_concentration"])
+        if concs:
+            metrics["anchor_concentration_per_task"] = concs
+            metrics["anchor_concentration"] = float(np.nanmean([np.nan if c is None else c for c in concs]))
         atomic_write_json(self.cdir / "metrics.json", metrics)
         plots = self.cdir / "plots"
         try:
             if self.cfg.continual.eval.enable:
-                plot_success_matrix(c, self.order, plots / "success_matrix.png",
-                                    title=f"{self.cfg.continual.sampler}: success c[i, j]")
+                plot_success_matrix(
+                    c,
+                    self.order,
+                    plots / "success_matrix.png",
+                    title=f"{self.cfg.continual.sampler}: success c[i, j]",
+                )
                 plot_task_curves(c, self.order, plots / "task_curves.png")
                 if done > 1:
                     plot_delta_histogram(sub, plots / "delta_histogram.png")
