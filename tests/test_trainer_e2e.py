@@ -39,24 +39,6 @@ POLICY = [
 ]
 
 
-@pytest.fixture(scope="module")
-def fetch_dataset(tmp_path_factory) -> tuple[str, Path]:
-    from lerobot_anchors.data.generate import generate_dataset
-    from lerobot_anchors.envs.common import make_suite
-
-    root = tmp_path_factory.mktemp("fetch") / "fg"
-    generate_dataset(
-        make_suite("fetch_goals", tasks=SHORT),
-        SHORT,
-        episodes_per_task=4,
-        repo_id="local/fg",
-        root=root,
-        seed=0,
-        progress=False,
-    )
-    return "local/fg", root
-
-
 def continual_args(dataset, out: Path, sampler="anchor", n_tasks=3, steps=6, extra=()):
     repo_id, root = dataset
     tasks = ",".join(TASKS[:n_tasks])

@@ -462,10 +462,19 @@ class ContinualRun:
         """Anchor concentration of the buffer (Appendix B.5) against pi^{n-1}'s own anchors."""
         from lerobot_anchors.eval.metrics import anchor_concentration
 
-        conc = anchor_concentration(manifest.indices, past.indices, mining.scores) if len(manifest) else float("nan")
+        conc = (
+            anchor_concentration(manifest.indices, past.indices, mining.scores)
+            if len(manifest)
+            else float("nan")
+        )
         atomic_write_json(
             self.task_dir(n) / "buffer_stats.json",
-            {"task_index": n, "size": len(manifest), "counts": manifest.counts(), "anchor_concentration": conc},
+            {
+                "task_index": n,
+                "size": len(manifest),
+                "counts": manifest.counts(),
+                "anchor_concentration": conc,
+            },
         )
 
     def _record_rank_digest(self, n: int, manifest) -> None:
@@ -477,47 +486,75 @@ class ContinualRun:
             {"rank": self.accelerator.process_index, "n": len(manifest), "sha256": digest},
         )
 
-    def _manifest_from_source(self, n: int):
-        from lerobot_anchors.data.export import load_buffer
-        from lerobot_anchors.samplers import BufferManifest
+    def _source_offsets(self, loaded) -> list[int]:
+        """Where each of the buffer's source datasets starts in this run's global index space."""
+        by_repo = {s.repo_id: s.frame_offset for s in self.sources}
+        offsets = []
+        for src in loaded.provenance.get("sources", []):
+            if src.get("repo_id") not in by_repo:
+                raise ContinualConfigError(
+                    f"--continual.buffer.source={self.cfg.continual.buffer.source} was exported from dataset "
+                    f"'{src.get('repo_id')}', which this run does not train on ({sorted(by_repo)}); pass that "
+                    "dataset with --dataset.repo_id or --continual.datasets."
+                )
+            offsets.append(by_repo[src["repo_id"]])
+        return offsets or [0]
 
-        loaded = load_buffer(self.cfg.continual.buffer.source)
-        offsets = [s.frame_offset for s in self.sources]
-        indices = np.asarray(loaded.global_indices(offsets), dtype=np.int64)
+    def _manifest_from_source(self, n: int):
+        """Replay exactly the frames of an exported buffer (those of them that are past at task n)."""
+        from lerobot_anchors.data.export import load_buffer
+        from lerobot_anchors.samplers import Budget, BufferManifest
+
+        source = self.cfg.continual.buffer.source
+        if not hasattr(self, "_loaded_buffer"):
+            self._loaded_buffer = load_buffer(source)
+        loaded = self._loaded_buffer
+        indices = np.asarray(loaded.global_indices(self._source_offsets(loaded)), dtype=np.int64)
+        every_train = np.concatenate([self.frames[t].train for t in self.order])
+        unknown = indices[~np.isin(indices, every_train)]
+        if len(unknown):
+            raise ContinualConfigError(
+                f"--continual.buffer.source={source}: {len(unknown)} of its frames are not training frames of "
+                f"this run (e.g. {unknown[:5].tolist()}); use a buffer exported from a run on the same dataset "
+                "with the same --continual.heldout_episodes and policy windows."
+            )
         past = self.past_data(n)
         pos = {int(g): i for i, g in enumerate(past.indices)}
-        outside = [int(g) for g in indices if int(g) not in pos]
-        if outside:
-            raise ContinualConfigError(
-                f"--continual.buffer.source={self.cfg.continual.buffer.source}: {len(outside)} of its frames "
-                f"are not past training frames of task {n} ('{self.order[n]}'), e.g. {outside[:5]}; use a "
-                "buffer exported from a run with the same dataset and task order."
+        keep = np.array([int(g) in pos for g in indices], dtype=bool)
+        if not keep.all():
+            logger.info(
+                "task %d: %d of the source buffer's %d frames are not past frames yet; replaying the rest",
+                n,
+                int((~keep).sum()),
+                len(indices),
             )
-        sel = np.array([pos[int(g)] for g in indices], dtype=np.int64)
+        sel = np.array([pos[int(g)] for g in indices[keep]], dtype=np.int64)
         return BufferManifest(
-            indices=indices,
-            reasons=np.asarray(loaded.reasons),
-            scores=np.asarray(loaded.scores, dtype=float),
+            indices=indices[keep],
+            reasons=np.asarray(loaded.reasons)[keep],
+            scores=np.asarray(loaded.scores, dtype=float)[keep],
             episode_ids=past.episode_ids[sel],
             task_ids=past.task_ids[sel],
-            sampler=f"source:{self.cfg.continual.buffer.source}",
+            sampler=f"source:{source}",
             seed=self.seed,
             task_index=n,
-            budget={"value": float(len(indices)), "unit": "frames"},
+            budget=Budget(int(keep.sum()), "frames"),
         )
 
     def _push_buffer(self, n: int, manifest) -> None:
+        from lerobot.datasets.factory import resolve_delta_timestamps
+
         from lerobot_anchors.data.export import export_buffer, push_buffer
 
         cc = self.cfg.continual
         repo_id = f"{cc.buffer.push_repo_prefix}_task{n:02d}"
         root = self.task_dir(n) / "buffer_dataset"
-        if not root.exists():
+        if not (root / "meta" / "info.json").exists():
             export_buffer(
                 self.lerobot_datasets,
-                manifest.indices,
-                reasons=manifest.reasons,
-                scores=manifest.scores,
+                manifest=manifest,
+                delta_timestamps=resolve_delta_timestamps(self.cfg.policy, self.sources[0].meta),
+                offsets=[s.frame_offset for s in self.sources],
                 repo_id=repo_id,
                 root=root,
                 provenance=self._provenance(n),
