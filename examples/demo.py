@@ -31,7 +31,7 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--tasks", default=",".join(DEFAULT_TASKS), help="fetch_goals task names, in training order"
     )
     p.add_argument("--episodes", type=int, default=50, help="expert demos per task")
-    p.add_argument("--steps", type=int, default=1000, help="training steps per task")
+    p.add_argument("--steps", type=int, default=600, help="training steps per task")
     p.add_argument("--batch_size", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--budget", type=float, default=0.05, help="buffer size, fraction of past training frames")

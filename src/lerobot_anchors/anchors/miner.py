@@ -35,6 +35,8 @@ import numpy as np
 from tqdm.auto import tqdm
 
 logger = logging.getLogger(__name__)
+# faiss logs every SIMD variant it fails to load at INFO; only the one it loads matters.
+logging.getLogger("faiss.loader").setLevel(logging.WARNING)
 
 # Purpose constant of the reference-subsample generator: ``np.random.default_rng([seed, _REFERENCE_RNG])``.
 _REFERENCE_RNG = 0xA1

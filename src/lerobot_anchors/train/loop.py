@@ -369,6 +369,11 @@ class ContinualRun:
                 )
         else:
             self.state = RunState.fresh(self.order)
+        self.wandb = None
+        if self.is_main and cfg.wandb.enable and cfg.wandb.project:
+            from lerobot.common.wandb_utils import WandBLogger
+
+            self.wandb = WandBLogger(cfg)
         if self.is_main:
             self.cdir.mkdir(parents=True, exist_ok=True)
             atomic_write_json(self.cdir / "config.json", cfg.to_dict())
@@ -805,6 +810,10 @@ class ContinualRun:
                 tracker.reduce_across_ranks()
                 if self.is_main:
                     logging.info("task %d %s", n, tracker)
+                    if self.wandb:
+                        self.wandb.log_dict(
+                            {**tracker.to_dict(), "task_index": n}, self.state.global_step + step
+                        )
                 tracker.reset_averages()
             if step < self.steps_per_task and cc.save_freq > 0 and step % cc.save_freq == 0:
                 self.save(n, step, optimizer, scheduler)
@@ -888,6 +897,10 @@ class ContinualRun:
                     self.state.loss[self.order.index(task)][n] = v
                 results["heldout_loss"] = losses
             atomic_write_json(self.task_dir(n) / "eval.json", results)
+            if self.wandb:
+                log = {f"success/{t}": r["success"] for t, r in results.get("success", {}).items()}
+                log.update({f"heldout_loss/{t}": v for t, v in results.get("heldout_loss", {}).items()})
+                self.wandb.log_dict({**log, "after_task": n}, self.state.global_step, mode="eval")
             self.state.evaluated[n] = True
             self.state.save(self.state_path)
             self.write_results()
