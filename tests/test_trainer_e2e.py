@@ -196,3 +196,23 @@ def test_two_process_ddp_run_has_rank_identical_manifests(fetch_dataset, tmp_pat
         assert [x["rank"] for x in digests] == [0, 1]
         assert digests[0]["sha256"] == digests[1]["sha256"] and digests[0]["n"] == digests[1]["n"]
     assert read(out / "continual" / "metrics.json")["complete"] is True
+
+
+def test_resume_of_a_run_killed_before_its_first_checkpoint(fetch_dataset, tmp_path):
+    out = tmp_path / "early"
+    (out / "continual").mkdir(parents=True)  # what a crash during the first task's set-up leaves
+    res = run(
+        [
+            str(BIN / "lerobot-continual-train"),
+            *continual_args(
+                fetch_dataset,
+                out,
+                n_tasks=1,
+                steps=2,
+                extra=["--continual.eval.enable=false", "--resume=true"],
+            ),
+        ]
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert read(out / "continual" / "state.json")["trained"] == [True]
+    assert (out / "checkpoints" / "last").exists()

@@ -246,30 +246,21 @@ class ContinualRun:
         self.cfg = cfg
         cc = cfg.continual
         cc.validate()  # values first: fail before touching any data
-        had_checkpoint = False
         if cfg.resume:
             _inject_resume_config_path(cfg)
-            had_checkpoint = True
-        if cfg.resume and cfg.output_dir and not (Path(cfg.output_dir) / "checkpoints" / "last").exists():
-            # Killed before the first checkpoint: nothing to resume but the state file.
-            had_checkpoint = False
-        if cfg.resume and not had_checkpoint:
-            cfg.resume = False  # LeRobot's validate would insist on a checkpoint
-            self._resume_without_checkpoint = True
-        else:
-            self._resume_without_checkpoint = False
-        if self._resume_without_checkpoint and cfg.output_dir and Path(cfg.output_dir).exists():
-            # validate() refuses an existing output dir when resume is False; move it aside briefly.
-            self._existing_output = Path(cfg.output_dir)
-        else:
-            self._existing_output = None
-        if self._existing_output is not None:
-            tmp = self._existing_output.with_name(self._existing_output.name + ".resume-tmp")
-            self._existing_output.rename(tmp)
+        # ``--resume`` of a run killed before its first checkpoint: only state.json (if anything) exists.
+        self._resume_without_checkpoint = bool(
+            cfg.resume and cfg.output_dir and not (Path(cfg.output_dir) / "checkpoints" / "last").exists()
+        )
+        if self._resume_without_checkpoint:
+            cfg.resume = False  # LeRobot's validate() would insist on a checkpoint to resume from
+            out_dir = Path(cfg.output_dir)
+            # ... and would refuse the existing output dir of a non-resumed run: validate a stand-in path.
+            cfg.output_dir = out_dir.with_name(out_dir.name + ".validate-placeholder")
             try:
                 cfg.validate()
             finally:
-                tmp.rename(self._existing_output)
+                cfg.output_dir = out_dir
         else:
             cfg.validate()
         if cfg.optimizer is None and cfg.use_policy_training_preset:
