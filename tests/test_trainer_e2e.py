@@ -216,3 +216,28 @@ def test_resume_of_a_run_killed_before_its_first_checkpoint(fetch_dataset, tmp_p
     assert res.returncode == 0, res.stderr[-3000:]
     assert read(out / "continual" / "state.json")["trained"] == [True]
     assert (out / "checkpoints" / "last").exists()
+
+
+def test_fixed_er_keeps_earlier_episodes_across_boundaries(fetch_dataset, tmp_path):
+    out = tmp_path / "fixed"
+    res = run(
+        [
+            str(BIN / "lerobot-continual-train"),
+            *continual_args(
+                fetch_dataset,
+                out,
+                sampler="fixed",
+                steps=2,
+                extra=[
+                    "--continual.eval.enable=false",
+                    "--continual.buffer.unit=frames",
+                    "--continual.buffer.budget=20",
+                ],
+            ),
+        ]
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    m1, m2 = (BufferManifest.load(d / "buffer_manifest.json") for d in task_dirs(out)[1:])
+    assert set(m1.task_ids.tolist()) == {0} and set(m2.task_ids.tolist()) == {0, 1}
+    assert set(m1.indices.tolist()) <= set(m2.indices.tolist())  # never resampled
+    assert set(m1.reasons.tolist()) == {"episode"}

@@ -439,7 +439,8 @@ class ContinualRun:
                 Budget(cc.buffer.budget, cc.buffer.unit),
                 seed=self.seed,
                 task_index=n,
-                previous=previous,
+                # Task 0's buffer is always empty ("none"); FixedER extends only its own manifests.
+                previous=previous if previous is not None and previous.sampler == cc.sampler else None,
                 mining=mining if cc.needs_miner else None,
                 anchor_share=cc.miner.anchor_share,
                 removal_share=cc.miner.removal_share,
