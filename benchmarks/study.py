@@ -110,6 +110,41 @@ def conditions(study: str) -> dict[str, list[str]]:
     return {name: table[name] for name in STUDIES[study]}
 
 
+def clone_first_task(base: Path, out: Path, steps: int) -> bool:
+    """Start ``out`` from ``base``'s finished first task, as a crashed-and-resumed run would.
+
+    Exact, not an approximation: task 0 never replays (its buffer is empty whatever the sampler), every
+    task starts from an RNG reseeded with (seed, task), and the trainer's resume is tested to reproduce
+    an uninterrupted run. It saves a third of the training of every condition after the first.
+    """
+    import shutil
+
+    ckpt = base / "checkpoints" / f"{steps:06d}"
+    state_path = base / "continual" / "state.json"
+    if out.exists() or not ckpt.exists() or not state_path.exists():
+        return False
+    state = json.loads(state_path.read_text())
+    if not (state["trained"][0] and state["evaluated"][0]):
+        return False
+    n = len(state["tasks"])
+    state.update(
+        trained=[True] + [False] * (n - 1),
+        evaluated=[True] + [False] * (n - 1),
+        success=[[row[0]] + [None] * (n - 1) for row in state["success"]],
+        loss=[[row[0]] + [None] * (n - 1) for row in state["loss"]],
+        global_step=steps,
+    )
+    tmp = out.with_name(out.name + ".cloning")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(ckpt, tmp / "checkpoints" / ckpt.name, symlinks=True)
+    (tmp / "checkpoints" / "last").symlink_to(ckpt.name)
+    task0 = next((base / "continual" / "tasks").glob("00_*"))
+    shutil.copytree(task0, tmp / "continual" / "tasks" / task0.name)
+    (tmp / "continual" / "state.json").write_text(json.dumps(state, indent=2))
+    tmp.rename(out)
+    return True
+
+
 def task_orders(tasks: list[str], n: int) -> list[list[str]]:
     """Cyclic rotations: every task is first once, and each pair is seen in both directions."""
     return [tasks[k % len(tasks) :] + tasks[: k % len(tasks)] for k in range(n)]
@@ -187,7 +222,16 @@ def main(argv=None) -> int:
 
     t0 = time.time()
     if not args.summarize_only:
-        codes = run_jobs(list(jobs.values()), parallel=args.parallel, log_dir=runs_root / tag / "logs")
+        # Phase 1: one base run per (order, seed) trains task 0 (and, as the "none" condition, the rest).
+        base_name = "none" if "none" in conds else next(iter(conds))
+        bases = {(k, s): j for (n, k, s), j in jobs.items() if n == base_name}
+        codes = run_jobs(list(bases.values()), parallel=args.parallel, log_dir=runs_root / tag / "logs")
+        # Phase 2: every other condition starts from its base run's first task.
+        for (name, k, s), job in jobs.items():
+            if name != base_name and clone_first_task(bases[(k, s)].out_dir, job.out_dir, scale["steps"]):
+                print(f"[study] {job.name}: starts from {bases[(k, s)].name}'s task 0", flush=True)
+        others = [j for (n, _, _), j in jobs.items() if n != base_name]
+        codes.update(run_jobs(others, parallel=args.parallel, log_dir=runs_root / tag / "logs"))
         failed = {k: v for k, v in codes.items() if v}
         if failed:
             print(f"[study] failed runs: {failed}", file=sys.stderr)
