@@ -79,6 +79,12 @@ class Job:
         return cmd
 
 
+def _running_elsewhere(job: Job) -> bool:
+    """A process (e.g. from an interrupted study invocation) is already training this job's run."""
+    out = subprocess.run(["pgrep", "-f", f"--output_dir={job.out_dir}( |$)"], capture_output=True, text=True)
+    return out.returncode == 0 and bool(out.stdout.strip())
+
+
 def run_jobs(jobs: Sequence[Job], *, parallel: int = 2, log_dir: Path | None = None) -> dict[str, int]:
     """Run the incomplete jobs, ``parallel`` at a time; returns each job's exit code (0 = done before)."""
     pending = [j for j in jobs if not j.is_complete()]
@@ -97,7 +103,14 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int = 2, log_dir: Path | None = N
     env_base.setdefault("MUJOCO_GL", "egl")
     while pending or running:
         while pending and len(running) < parallel:
-            job = pending.pop(0)
+            free = [j for j in pending if not _running_elsewhere(j)]
+            if not free:
+                break
+            job = free[0]
+            pending.remove(job)
+            if job.is_complete():
+                codes[job.name] = 0
+                continue
             log_path = (log_dir or job.out_dir.parent) / f"{job.name}.log"
             log_path.parent.mkdir(parents=True, exist_ok=True)
             log = open(log_path, "a")  # noqa: SIM115 - closed when the process ends
