@@ -29,6 +29,8 @@ SAMPLERS: tuple[str, ...] = (
     "anchor",
     "random_minus_anchors",
     "anchor_no_disagreement",
+    "mir",
+    "gss",
 )
 # Samplers that need the Memory Anchor miner (latents + action disagreement) at each task boundary.
 MINING_SAMPLERS: frozenset[str] = frozenset({"anchor", "random_minus_anchors", "anchor_no_disagreement"})

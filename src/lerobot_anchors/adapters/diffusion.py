@@ -184,6 +184,37 @@ class DiffusionAdapter(AdapterBase):
             pred = self._denoise(prepared, global_cond, level, generator)
             return global_cond, self._disagreement(pred, prepared)
 
+    def loss_per_sample(self, batch: dict, generator: GeneratorLike = None) -> Tensor:
+        """(B,) the training loss of each frame (DiffusionModel.compute_loss without the batch mean).
+
+        Noise and timestep are drawn from ``generator`` (one per row for frame-wise determinism), so two
+        calls with equally seeded generators score the same noised samples: what MIR needs to compare a
+        frame's loss before and after a virtual update, and what GSS needs for per-frame gradients.
+        Gradients flow (no inference mode); the policy's train/eval mode is left as it is.
+        """
+        prepared = self._prepare(batch)
+        global_cond = self.model._prepare_global_conditioning(prepared)
+        trajectory = self._label_chunk(prepared)
+        b = trajectory.shape[0]
+        eps = randn(trajectory.shape, generator, self.device, trajectory.dtype)
+        n_train = self.num_train_timesteps
+        if generator is None:
+            timesteps = torch.randint(0, n_train, (b,), device=self.device)
+        else:
+            gens = [generator] * b if isinstance(generator, torch.Generator) else list(generator)
+            timesteps = torch.cat(
+                [torch.randint(0, n_train, (1,), generator=g, device=g.device) for g in gens]
+            )
+            timesteps = timesteps.to(self.device)
+        noisy = self.model.noise_scheduler.add_noise(trajectory, eps, timesteps)
+        pred = self.model.unet(noisy, timesteps, global_cond=global_cond)
+        target = eps if self.config.prediction_type == "epsilon" else trajectory
+        loss = torch.nn.functional.mse_loss(pred, target, reduction="none")
+        if self.config.do_mask_loss_for_padding and "action_is_pad" in prepared:
+            mask = (~prepared["action_is_pad"]).unsqueeze(-1).to(loss.dtype)
+            return (loss * mask).sum(dim=(1, 2)) / (mask.sum(dim=(1, 2)) * loss.shape[-1]).clamp_min(1)
+        return loss.mean(dim=(1, 2))
+
     def _denoise(self, prepared: dict, global_cond: Tensor, level: float, generator: GeneratorLike) -> Tensor:
         timesteps = self.denoise_timesteps(level)
         scheduler = self._inference_scheduler()

@@ -64,9 +64,9 @@ PROVENANCE_VERSION = 1
 CARD_TAGS: tuple[str, ...] = ("lerobot-anchors", "memory-anchors")
 
 # Reason codes of ``anchors.reason``. ``context`` marks frames exported only for the delta windows.
-REASON_CODES: dict[str, int] = {"anchor": 0, "random": 1, "episode": 2, "context": -1}
+REASON_CODES: dict[str, int] = {"anchor": 0, "random": 1, "episode": 2, "gss": 3, "context": -1}
 REASON_NAMES: dict[int, str] = {v: k for k, v in REASON_CODES.items()}
-SELECTABLE_REASONS: frozenset[str] = frozenset({"anchor", "random", "episode"})
+SELECTABLE_REASONS: frozenset[str] = frozenset({"anchor", "random", "episode", "gss"})
 
 ANCHOR_FEATURES: dict[str, dict[str, Any]] = {
     "anchors.source_index": {"dtype": "int64", "shape": (1,), "names": None},

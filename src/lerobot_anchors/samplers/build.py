@@ -360,7 +360,13 @@ def build_manifest(
     all_pos = np.arange(n_past, dtype=np.int64)
     meta: dict[str, Any] = {"n_frames_budget": m}
 
-    if sampler == "random":
+    if sampler == "gss":
+        raise ValueError(
+            "sampler 'gss' selects by per-frame gradients, which need the policy: the trainer builds it "
+            "(lerobot_anchors.train.baselines.gss_greedy); build_manifest only draws index-level buffers."
+        )
+    if sampler in ("random", "mir"):
+        # MIR keeps a RandER buffer; what it changes is which buffer frames each batch replays.
         rng = np.random.default_rng([seed, task_index, RNG_RANDOM])
         manifest = _manifest(past, _draw(rng, all_pos, m), ["random"] * m, None, meta=meta, **common)
     else:

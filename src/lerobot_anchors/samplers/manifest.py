@@ -20,7 +20,7 @@ import numpy as np
 
 from lerobot_anchors.samplers.budget import Budget
 
-REASONS: frozenset[str] = frozenset({"anchor", "random", "episode"})
+REASONS: frozenset[str] = frozenset({"anchor", "random", "episode", "gss"})
 MANIFEST_VERSION = 1
 
 

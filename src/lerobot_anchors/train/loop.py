@@ -433,21 +433,28 @@ class ContinualRun:
             mining = None
             if cc.needs_miner or cc.miner.measure_concentration:
                 mining = self.mine(n, past)
-            manifest = build_manifest(
-                cc.sampler,
-                past,
-                Budget(cc.buffer.budget, cc.buffer.unit),
-                seed=self.seed,
-                task_index=n,
-                # Task 0's buffer is always empty ("none"); FixedER extends only its own manifests.
-                previous=previous if previous is not None and previous.sampler == cc.sampler else None,
-                mining=mining if cc.needs_miner else None,
-                anchor_share=cc.miner.anchor_share,
-                removal_share=cc.miner.removal_share,
-                total_tasks=self.n_tasks,
-            )
-            if mining is not None and self.is_main:
-                self._write_buffer_stats(n, manifest, past, mining)
+            if cc.sampler == "gss":
+                manifest = self._build_gss(n, previous)
+            else:
+                manifest = build_manifest(
+                    cc.sampler,
+                    past,
+                    Budget(cc.buffer.budget, cc.buffer.unit),
+                    seed=self.seed,
+                    task_index=n,
+                    # Task 0's buffer is always empty ("none"); FixedER extends only its own manifests.
+                    previous=previous if previous is not None and previous.sampler == cc.sampler else None,
+                    mining=mining if cc.needs_miner else None,
+                    anchor_share=cc.miner.anchor_share,
+                    removal_share=cc.miner.removal_share,
+                    total_tasks=self.n_tasks,
+                )
+            if cc.sampler == "mir":
+                manifest.sampler = "mir"
+            if mining is not None:
+                self._mining = {n: mining}
+                if self.is_main:
+                    self._write_buffer_stats(n, manifest, past, mining)
         if self.is_main:
             manifest.save(path)
             if cc.buffer.push_to_hub and len(manifest) > 0:
@@ -455,12 +462,65 @@ class ContinualRun:
         self._record_rank_digest(n, manifest)
         return manifest
 
-    def _write_buffer_stats(self, n: int, manifest, past, mining) -> None:
-        """Anchor concentration of the buffer (Appendix B.5) against pi^{n-1}'s own anchors."""
+    def _build_gss(self, n: int, previous):
+        """GSS-Greedy: the frames of task n-1 stream past the previous GSS buffer (see train.baselines)."""
+        from lerobot_anchors.adapters import make_adapter
+        from lerobot_anchors.samplers import Budget, BufferManifest
+        from lerobot_anchors.train.baselines import frame_gradients, gss_greedy
+
+        cc = self.cfg.continual
+        past = self.past_data(n)
+        budget = Budget(cc.buffer.budget, cc.buffer.unit)
+        size = budget.resolve_frames(len(past), past.n_episodes)
+        prev = previous if previous is not None and previous.sampler == "gss" else None
+        kept = np.asarray(prev.indices, dtype=np.int64) if prev is not None else np.zeros(0, np.int64)
+        kept_scores = np.asarray(prev.scores, dtype=float) if prev is not None else np.zeros(0)
+        rng = np.random.default_rng([self.seed, n, 13])
+        stream = rng.permutation(self.frames[self.order[n - 1]].train)[: cc.gss_pool]
+        candidates = np.concatenate([kept, stream])
+        t0 = time.perf_counter()
+        grads = frame_gradients(
+            make_adapter(self.unwrapped),
+            self.unwrapped,
+            self.batch_from_indices,
+            candidates,
+            seed=_task_seed(self.seed, n, 14),
+        )
+        ids, scores = gss_greedy(
+            grads[: len(kept)], kept_scores, grads[len(kept) :], size, seed=_task_seed(self.seed, n, 15)
+        )
+        indices = candidates[ids]
+        pos = {int(g): i for i, g in enumerate(past.indices)}
+        sel = np.array([pos[int(g)] for g in indices], dtype=np.int64)
+        logger.info(
+            "GSS buffer at boundary %d: %d frames from %d candidates in %.1f s",
+            n,
+            len(indices),
+            len(candidates),
+            time.perf_counter() - t0,
+        )
+        return BufferManifest(
+            indices=indices,
+            reasons=np.array(["gss"] * len(indices)),
+            scores=scores,
+            episode_ids=past.episode_ids[sel],
+            task_ids=past.task_ids[sel],
+            sampler="gss",
+            seed=self.seed,
+            task_index=n,
+            budget=budget,
+            meta={"n_candidates": len(candidates), "n_frames_budget": size},
+        )
+
+    def _write_buffer_stats(self, n: int, manifest, past, mining, sample_counts=None) -> None:
+        """Anchor concentration of the buffer (Appendix B.5) against pi^{n-1}'s own anchors.
+
+        With ``sample_counts`` (MIR), over the 40 percent of the buffer sampled most during training.
+        """
         from lerobot_anchors.eval.metrics import anchor_concentration
 
         conc = (
-            anchor_concentration(manifest.indices, past.indices, mining.scores)
+            anchor_concentration(manifest.indices, past.indices, mining.scores, sample_counts=sample_counts)
             if len(manifest)
             else float("nan")
         )
@@ -744,11 +804,21 @@ class ContinualRun:
 
         frames = self.frames[self.order[n]]
         world, rank = acc.num_processes, acc.process_index
+        replay = np.asarray(manifest.indices, dtype=np.int64)
+        batch_size, share = cfg.batch_size, cc.replay_share
+        mir = cc.sampler == "mir" and len(replay) > 0
+        if mir:
+            # Draw C candidates per replay slot; MIR keeps the most interfered of them (see baselines).
+            n_replay = int(np.floor(share * batch_size + 0.5))
+            n_current = batch_size - n_replay
+            n_cand = min(n_replay * cc.mir_candidates, len(replay))
+            batch_size, share = n_current + n_cand, n_cand / (n_current + n_cand)
+        self._replay_counts = self._load_replay_counts(resume_ckpt) if resume_ckpt is not None else {}
         sampler = ReplayBatchSampler(
             frames.train,
-            np.asarray(manifest.indices, dtype=np.int64),
-            cfg.batch_size,
-            cc.replay_share,
+            replay,
+            batch_size,
+            share,
             seed=self.seed,
             task_index=n,
             num_batches=self.steps_per_task * world,
@@ -784,8 +854,14 @@ class ContinualRun:
             if b % world != rank:
                 continue
             t0 = time.perf_counter()
+            if mir:
+                indices = self._mir_indices(n, b, indices, n_current, n_replay, optimizer)
             batch = self.batch_from_indices(indices)
             tracker.dataloading_s = time.perf_counter() - t0
+            if len(replay):  # replay frames are the batch's non-current-task frames
+                arr = np.asarray(indices, dtype=np.int64)
+                for g in arr[~np.isin(arr, frames.train)]:
+                    self._replay_counts[int(g)] = self._replay_counts.get(int(g), 0) + 1
             tracker, _ = update_policy(
                 tracker,
                 self.policy,
@@ -811,12 +887,43 @@ class ContinualRun:
                 self.save(n, step, optimizer, scheduler)
                 _maybe_crash("step", self.state.global_step + step)
         bar.close()
+        if self.is_main and len(replay):
+            counts = np.array([self._replay_counts.get(int(g), 0) for g in replay], dtype=np.int64)
+            atomic_write_json(self.task_dir(n) / "replay_counts.json", {"indices": replay, "counts": counts})
+            mining = getattr(self, "_mining", {}).get(n)
+            if mining is not None and cc.sampler == "mir":
+                self._write_buffer_stats(n, manifest, self.past_data(n), mining, sample_counts=counts)
         self.save(n, self.steps_per_task, optimizer, scheduler)
         self.state.global_step += self.steps_per_task
         self.state.trained[n] = True
         if self.is_main:
             self.state.save(self.state_path)
         acc.wait_for_everyone()
+
+    def _mir_indices(self, n: int, b: int, indices, n_current: int, n_replay: int, optimizer) -> list[int]:
+        from lerobot_anchors.adapters import make_adapter
+        from lerobot_anchors.train.baselines import mir_select
+
+        indices = np.asarray(indices, dtype=np.int64)
+        current, candidates = indices[:n_current], indices[n_current:]
+        pos = mir_select(
+            make_adapter(self.unwrapped),
+            self.unwrapped,
+            self.batch_from_indices(current),
+            self.batch_from_indices(candidates),
+            candidates,
+            n_select=n_replay,
+            lr=float(optimizer.param_groups[0]["lr"]),
+            seed=_task_seed(self.seed, n, 20 + b),
+        )
+        return [*current.tolist(), *candidates[pos].tolist()]
+
+    def _load_replay_counts(self, ckpt: Path | None) -> dict[int, int]:
+        try:
+            info = read_json(ckpt / "training_state" / CKPT_STATE_FILE)
+        except (OSError, ValueError, TypeError):
+            return {}
+        return {int(k): int(v) for k, v in info.get("replay_counts", [])}
 
     def save(self, n: int, step_in_task: int, optimizer, scheduler) -> None:
         from lerobot.common.train_utils import (
@@ -846,6 +953,7 @@ class ContinualRun:
                     "task_index": n,
                     "task": self.order[n],
                     "step_in_task": step_in_task,
+                    "replay_counts": sorted(getattr(self, "_replay_counts", {}).items()),
                     "steps_per_task": self.steps_per_task,
                     "global_step": global_step,
                 },
