@@ -13,6 +13,19 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+# A DiffusionPolicy small enough for CPU tests (~30k parameters), as CLI flags.
+TINY_POLICY = [
+    "--policy.type=diffusion",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--policy.horizon=8",
+    "--policy.n_action_steps=4",
+    "--policy.drop_n_last_frames=3",
+    "--policy.down_dims=[16,32]",
+    "--policy.diffusion_step_embed_dim=16",
+    "--policy.num_inference_steps=4",
+    "--policy.noise_scheduler_type=DDIM",
+]
 TINY_TASKS = ["reach the left target", "reach the right target", "reach the far target"]
 
 

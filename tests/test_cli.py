@@ -9,20 +9,10 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import TINY_POLICY
 
 BIN = Path(sys.executable).parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
-TINY_POLICY = [
-    "--policy.type=diffusion",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.horizon=8",
-    "--policy.n_action_steps=4",
-    "--policy.drop_n_last_frames=3",
-    "--policy.down_dims=[16,32]",
-    "--policy.diffusion_step_embed_dim=16",
-    "--policy.num_inference_steps=5",
-]
 
 
 def run(cmd: list[str], timeout: int = 300) -> subprocess.CompletedProcess:

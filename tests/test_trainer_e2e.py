@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import TINY_POLICY
 
 from lerobot_anchors.eval.metrics import all_metrics
 from lerobot_anchors.samplers import BufferManifest
@@ -25,18 +26,6 @@ ENV = {
 }
 SHORT = ["push_left", "push_right", "push_far"]
 TASKS = ["push the block to the left", "push the block to the right", "push the block away from the robot"]
-POLICY = [
-    "--policy.type=diffusion",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.horizon=8",
-    "--policy.n_action_steps=4",
-    "--policy.drop_n_last_frames=3",
-    "--policy.down_dims=[16,32]",
-    "--policy.diffusion_step_embed_dim=16",
-    "--policy.num_inference_steps=4",
-    "--policy.noise_scheduler_type=DDIM",
-]
 
 
 def continual_args(dataset, out: Path, sampler="anchor", n_tasks=3, steps=6, extra=()):
@@ -45,7 +34,7 @@ def continual_args(dataset, out: Path, sampler="anchor", n_tasks=3, steps=6, ext
     return [
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
-        *POLICY,
+        *TINY_POLICY,
         "--env.type=fetch_goals",
         f"--env.task={','.join(SHORT)}",
         f"--continual.sampler={sampler}",
