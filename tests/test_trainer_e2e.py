@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_POLICY
+from conftest import TINY_POLICY, make_lowdim_dataset
 
 from lerobot_anchors.eval.metrics import all_metrics
 from lerobot_anchors.samplers import BufferManifest
@@ -230,3 +230,66 @@ def test_fixed_er_keeps_earlier_episodes_across_boundaries(fetch_dataset, tmp_pa
     assert set(m1.task_ids.tolist()) == {0} and set(m2.task_ids.tolist()) == {0, 1}
     assert set(m1.indices.tolist()) <= set(m2.indices.tolist())  # never resampled
     assert set(m1.reasons.tolist()) == {"episode"}
+
+
+def test_task_sequence_from_several_datasets(tmp_path):
+    """One task per local dataset (same features); a mismatching dataset is refused up front."""
+    from lerobot_anchors.data.generate import generate_dataset
+    from lerobot_anchors.envs.common import make_suite
+
+    suite = make_suite("fetch_goals", tasks=SHORT)
+    roots = {}
+    for task in SHORT[:2]:
+        roots[task] = tmp_path / task
+        generate_dataset(
+            suite,
+            [task],
+            episodes_per_task=3,
+            repo_id=f"local/{task}",
+            root=roots[task],
+            seed=0,
+            progress=False,
+        )
+    out = tmp_path / "multi"
+    res = run(
+        [
+            str(BIN / "lerobot-continual-train"),
+            f"--dataset.repo_id=local/{SHORT[0]}",
+            f"--dataset.root={roots[SHORT[0]]}",
+            f"--continual.datasets=[local/{SHORT[1]}@{roots[SHORT[1]]}]",
+            *TINY_POLICY,
+            "--env.type=fetch_goals",
+            f"--env.task={','.join(SHORT)}",
+            "--continual.sampler=anchor",
+            "--continual.steps_per_task=2",
+            "--continual.eval.n_episodes=1",
+            "--continual.eval.batch_size=1",
+            "--continual.buffer.budget=0.3",
+            "--continual.miner.k=3",
+            "--batch_size=8",
+            "--log_freq=0",
+            f"--output_dir={out}",
+        ]
+    )
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert read(out / "continual" / "success_matrix.json")["tasks"] == TASKS[:2]  # all tasks, dataset order
+    m = BufferManifest.load(task_dirs(out)[1] / "buffer_manifest.json")
+    n_first = sum(1 for _ in (roots[SHORT[0]] / "data").rglob("*.parquet"))
+    assert n_first >= 1 and len(m) > 0 and set(m.task_ids.tolist()) == {0}
+
+    other = tmp_path / "other"  # a dataset with other features (and fps): refused before any training
+    make_lowdim_dataset(other, repo_id="local/other")
+    bad = run(
+        [
+            str(BIN / "lerobot-continual-train"),
+            f"--dataset.repo_id=local/{SHORT[0]}",
+            f"--dataset.root={roots[SHORT[0]]}",
+            f"--continual.datasets=[local/other@{other}]",
+            *TINY_POLICY,
+            "--continual.sampler=random",
+            "--continual.eval.enable=false",
+            f"--output_dir={tmp_path / 'bad'}",
+        ]
+    )
+    assert bad.returncode == 2
+    assert "local/other" in bad.stderr and "--continual.datasets" in bad.stderr and "fps" in bad.stderr

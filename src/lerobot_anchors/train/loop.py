@@ -113,7 +113,10 @@ def load_sources(cfg) -> list[Source]:
         frame_offset += meta.total_frames
         episode_offset += meta.total_episodes
     if len(sources) > 1:
-        check_same_features({f"{s.repo_id}": s.meta for s in sources})
+        try:
+            check_same_features({f"{s.repo_id}": s.meta for s in sources})
+        except ValueError as e:  # a flag to fix, not a crash: say which datasets
+            raise ContinualConfigError(f"--dataset.repo_id / --continual.datasets: {e}") from e
     return sources
 
 
