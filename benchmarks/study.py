@@ -242,6 +242,7 @@ def main(argv=None) -> int:
         r = load_run(job.out_dir)
         if r is not None:
             results[key] = r
+    job_logs = {key: runs_root / tag / "logs" / f"{job.name}.log" for key, job in jobs.items()}
     ref_name = next((n for n in conds if n.startswith("random")), None)
     ref = [(r["c"], r["tasks"]) for (n, _, _), r in results.items() if n == ref_name]
     pairs = top_conflict_pairs(ref, n=min(3, len(tasks) * (len(tasks) - 1) // 2)) if ref else []
@@ -261,11 +262,24 @@ def main(argv=None) -> int:
             "nbt": [nbt(r["c"]) for r in rs],
             "auc": [auc(r["c"]) for r in rs],
             "conflict_nbt": [task_conflict_nbt(r["c"], r["tasks"], pairs) for r in rs] if pairs else [],
+            "anchor_concentration": [
+                r["metrics"]["anchor_concentration"]
+                for r in rs
+                if r["metrics"].get("anchor_concentration") is not None
+            ],
         }
         summary["conditions"][name] = {
             "n_runs": len(rs),
             **{k: dict(zip(("mean", "sem"), mean_sem(v))) for k, v in per.items() if v},
-            "per_run": [{"tasks": r["tasks"], "success_matrix": r["c"].tolist()} for r in rs],
+            "per_run": [
+                {
+                    "tasks": r["tasks"],
+                    "success_matrix": r["c"].tolist(),
+                    "wall_s": _run_wall(job_logs.get(key)),
+                }
+                for key, r in sorted(results.items())
+                if key[0] == name
+            ],
         }
     out_dir = args.results / f"{args.study}_{args.suite}"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -296,8 +310,82 @@ def main(argv=None) -> int:
             plot_sweep(
                 xs, series, out_dir / "sweep_nbt.png", xlabel="buffer (fraction of past data)", ylabel="NBT"
             )
+    (out_dir / "README.md").write_text(format_markdown(summary))
     print(format_summary(summary))
     return 0
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def _run_wall(log: Path | None) -> float | None:
+    """Seconds between the first and last LeRobot log line of a run's (last) invocation."""
+    import datetime as dt
+    import re
+
+    if log is None or not log.exists():
+        return None
+    text = log.read_text(errors="replace").split("\n$ ")[-1]
+    stamps = re.findall(r"^INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)", text, flags=re.M)
+    if len(stamps) < 2:
+        return None
+    t = [dt.datetime.strptime(x, "%Y-%m-%d %H:%M:%S") for x in (stamps[0], stamps[-1])]
+    return (t[1] - t[0]).total_seconds()
+
+
+def format_markdown(summary: dict) -> str:
+    """The results page: table, per-run matrices, command, machine. The reading is written by hand."""
+
+    def cell(s, k):
+        v = s.get(k)
+        return "–" if not v or v.get("mean") is None else f"{v['mean']:.3f} ± {v['sem']:.3f}"
+
+    lines = [
+        f"# {summary['study']} on {summary['suite']} ({summary['scale']} scale)",
+        "",
+        f"Command: `{summary['command']}`  ",
+        f"Machine: {summary['machine']}; one torch thread per run, two runs side by side.  ",
+        f"Settings: {json.dumps({k: v for k, v in summary['settings'].items() if k != 'policy'})}; "
+        f"policy flags `{' '.join(summary['policy_flags'])}`.  ",
+        f"Task-conflict pairs (RandER's largest mean Δ over the orders): {summary['conflict_pairs']}",
+        "",
+        "Mean ± SEM over task orders. NBT: forgetting (lower is better); AUC, FWT: higher is better; conflict "
+        "NBT: mean Δ over the conflict pairs; anchor conc.: share of pi^{n-1}'s top-10 % anchors in the buffer.",
+        "",
+        "| condition | runs | FWT | NBT | AUC | conflict NBT | anchor conc. |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, s in summary["conditions"].items():
+        lines.append(
+            f"| {name} | {s['n_runs']} | {cell(s, 'fwt')} | {cell(s, 'nbt')} | {cell(s, 'auc')} | "
+            f"{cell(s, 'conflict_nbt')} | {cell(s, 'anchor_concentration')} |"
+        )
+    lines += [
+        "",
+        "![comparison](comparison.png)",
+        "",
+        "## Success matrices (c[i][j]: task i after task j)",
+        "",
+    ]
+    for name, s in summary["conditions"].items():
+        for r in s["per_run"]:
+            wall = f", {r['wall_s']:.0f} s wall" if r.get("wall_s") else ""
+            rows = "; ".join(
+                "[" + ", ".join("–" if v is None or v != v else f"{v:.2f}" for v in row) + "]"
+                for row in r["success_matrix"]
+            )
+            lines.append(
+                f"* **{name}**, order {[t.split(' the block ')[-1] for t in r['tasks']]}{wall}: {rows}"
+            )
+    lines += ["", "## Reading", "", "(written by hand below, from the numbers above)", ""]
+    return "\n".join(lines)
 
 
 def _nan_none(x):
