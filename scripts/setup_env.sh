@@ -8,7 +8,7 @@ VENV="${LEROBOT_ANCHORS_VENV:-.venv}"
 find_python() {
   local cands=() c
   [ -n "${PYTHON:-}" ] && cands+=("$PYTHON")
-  cands+=(python3.13 python3.12 python3 python)
+  cands+=(python3.12 python3.13 python3 python)  # 3.12 first: the version everything is tested on
   if command -v pyenv >/dev/null 2>&1; then
     local root; root="$(pyenv root)"
     for c in "$root"/versions/3.1[2-9]*/bin/python3 "$root"/versions/3.[2-9][0-9]*/bin/python3; do
