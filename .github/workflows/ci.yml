@@ -22,5 +22,5 @@ jobs:
         env:
           MUJOCO_GL: egl
         run: |
-          sudo apt-get update && sudo apt-get install -y libegl1 libgl1
+          sudo apt-get update && sudo apt-get install -y libegl1 libgl1 libgl1-mesa-dri libegl-mesa0
           ./.ci/run
