@@ -181,7 +181,12 @@ def test_mining_samplers_validate_their_mining_result() -> None:
     with pytest.raises(ValueError, match="anchor_no_disagreement"):
         build_manifest("anchor", past, b, seed=0, task_index=3, mining=fake_mining(len(past), skip=True))
     with pytest.raises(ValueError, match="unknown"):
-        build_manifest("mir", past, b, seed=0, task_index=3)
+        build_manifest("bogus", past, b, seed=0, task_index=3)
+    with pytest.raises(ValueError, match="need the policy"):
+        build_manifest("gss", past, b, seed=0, task_index=3)
+    # MIR keeps a RandER buffer (it changes what each batch replays, not the buffer)
+    mir = build_manifest("mir", past, b, seed=0, task_index=3)
+    assert mir.indices.tolist() == build_manifest("random", past, b, seed=0, task_index=3).indices.tolist()
 
 
 def test_anchor_no_disagreement_records_sampler() -> None:

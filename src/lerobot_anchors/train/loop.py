@@ -452,8 +452,6 @@ class ContinualRun:
                     removal_share=cc.miner.removal_share,
                     total_tasks=self.n_tasks,
                 )
-            if cc.sampler == "mir":
-                manifest.sampler = "mir"
             if mining is not None:
                 self._mining = {n: mining}
                 if self.is_main:
