@@ -179,6 +179,9 @@ def main(argv=None) -> int:
     p.add_argument("--runs", type=Path, default=Path("outputs/studies"))
     p.add_argument("--results", type=Path, default=Path("docs/results"))
     p.add_argument("--summarize_only", action="store_true", help="collect finished runs, start nothing")
+    p.add_argument(
+        "--produced_by", default="", help="for the results page: the commands that trained the runs"
+    )
     args = p.parse_args(argv)
     scale = dict(SCALES[args.scale])
     for key in ("steps", "episodes", "eval_episodes", "batch_size"):
@@ -286,8 +289,9 @@ def main(argv=None) -> int:
     summary["command"] = " ".join(
         ["python", "benchmarks/study.py", *(argv if argv is not None else sys.argv[1:])]
     )
+    summary["produced_by"] = args.produced_by
     summary["machine"] = (
-        f"{platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} cores"
+        f"{_cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, no GPU"
     )
     summary["wall_s_this_invocation"] = wall
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_nan_none))
@@ -351,6 +355,7 @@ def format_markdown(summary: dict) -> str:
         f"# {summary['study']} on {summary['suite']} ({summary['scale']} scale)",
         "",
         f"Command: `{summary['command']}`  ",
+        *([f"Runs trained by: {summary['produced_by']}  "] if summary.get("produced_by") else []),
         f"Machine: {summary['machine']}; one torch thread per run, two runs side by side.  ",
         f"Settings: {json.dumps({k: v for k, v in summary['settings'].items() if k != 'policy'})}; "
         f"policy flags `{' '.join(summary['policy_flags'])}`.  ",
