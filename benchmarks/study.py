@@ -287,7 +287,8 @@ def main(argv=None) -> int:
     out_dir = args.results / f"{args.study}_{args.suite}"
     out_dir.mkdir(parents=True, exist_ok=True)
     summary["command"] = " ".join(
-        ["python", "benchmarks/study.py", *(argv if argv is not None else sys.argv[1:])]
+        ["python", "benchmarks/study.py"]
+        + [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--produced_by")]
     )
     summary["produced_by"] = args.produced_by
     summary["machine"] = (
@@ -314,7 +315,11 @@ def main(argv=None) -> int:
             plot_sweep(
                 xs, series, out_dir / "sweep_nbt.png", xlabel="buffer (fraction of past data)", ylabel="NBT"
             )
-    (out_dir / "README.md").write_text(format_markdown(summary))
+    reading = out_dir / "reading.md"  # the hand-written interpretation, kept across re-summaries
+    page = format_markdown(summary)
+    if reading.exists():
+        page = page.replace("(written by hand below, from the numbers above)\n", reading.read_text())
+    (out_dir / "README.md").write_text(page)
     print(format_summary(summary))
     return 0
 
