@@ -81,7 +81,9 @@ class Job:
 
 def _running_elsewhere(job: Job) -> bool:
     """A process (e.g. from an interrupted study invocation) is already training this job's run."""
-    out = subprocess.run(["pgrep", "-f", "--", f"--output_dir={job.out_dir}( |$)"], capture_output=True, text=True)
+    out = subprocess.run(
+        ["pgrep", "-f", "--", f"--output_dir={job.out_dir}( |$)"], capture_output=True, text=True
+    )
     return out.returncode == 0 and bool(out.stdout.strip())
 
 

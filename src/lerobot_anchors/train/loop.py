@@ -286,10 +286,7 @@ class ContinualRun:
         self.cdir = self.out / CONTINUAL_DIR
         self.seed = cfg.seed if cfg.seed is not None else 0
         self.n_tasks = len(self.order)
-        self.steps_per_task = self._steps_per_task_placeholder()
-
-    def _steps_per_task_placeholder(self) -> int:
-        return self.cfg.continual.steps_per_task
+        self.steps_per_task = cfg.continual.steps_per_task  # epochs_per_task is resolved in setup()
 
     # -- set-up -------------------------------------------------------------------------------------
 
@@ -712,9 +709,6 @@ class ContinualRun:
 
         tdir = self.task_dir(n)
         top = result.anchor_indices[:50]
-        ep_index = {}
-        for s_pos, s in enumerate(self.sources):
-            ep_index[s_pos] = s
         report = {
             "task_index": n,
             "task": self.order[n],
