@@ -3,7 +3,6 @@
 No ``from __future__ import annotations``: ``parser.wrap()`` needs the real class object.
 """
 
-import logging
 import sys
 
 from lerobot.configs import parser
@@ -20,6 +19,5 @@ def continual_train(cfg: ContinualTrainPipelineConfig, accelerator=None):
         return run_continual(cfg, accelerator=accelerator)
     except ContinualConfigError as e:
         # A bad flag is the user's to fix: say which, without a traceback.
-        logging.getLogger("lerobot_anchors").error("%s", e)
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
