@@ -59,3 +59,8 @@ def read_json(path: str | Path) -> Any:
 def slugify(text: str, max_len: int = 40) -> str:
     slug = re.sub(r"[^a-zA-Z0-9]+", "_", text).strip("_").lower()
     return slug[:max_len] or "task"
+
+
+def task_seed(seed: int, task_pos: int, purpose: int) -> int:
+    """A seed derived from (run seed, task position, purpose): the same on every rank and every rerun."""
+    return int(np.random.default_rng([seed, task_pos, purpose]).integers(0, 2**31 - 1))

@@ -33,7 +33,9 @@ import numpy as np
 import torch
 
 from lerobot_anchors.config import ContinualConfigError, validate_tasks_against_dataset
-from lerobot_anchors.utils import atomic_write_json, read_json, slugify
+from lerobot_anchors.train.buffers import BufferBuilding
+from lerobot_anchors.train.mining import AnchorMining
+from lerobot_anchors.utils import atomic_write_json, read_json, slugify, task_seed
 
 logger = logging.getLogger(__name__)
 
@@ -52,10 +54,6 @@ def _maybe_crash(kind: str, value: int) -> None:
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(17)
-
-
-def _task_seed(seed: int, task_pos: int, purpose: int) -> int:
-    return int(np.random.default_rng([seed, task_pos, purpose]).integers(0, 2**31 - 1))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -242,7 +240,7 @@ def _inject_resume_config_path(cfg) -> None:
         sys.argv.append(f"--config_path={last}")
 
 
-class ContinualRun:
+class ContinualRun(BufferBuilding, AnchorMining):
     def __init__(self, cfg, accelerator=None):
         from lerobot.utils.utils import init_logging
 
@@ -408,356 +406,6 @@ class ContinualRun:
             tids.append(np.full(len(f.train), j))
         return PastData(np.concatenate(idx), np.concatenate(eps), np.concatenate(tids))
 
-    # -- the buffer ---------------------------------------------------------------------------------
-
-    def build_buffer(self, n: int, previous):
-        """The replay manifest for task n (identical on every rank)."""
-        from lerobot_anchors.samplers import Budget, BufferManifest, build_manifest
-
-        cc = self.cfg.continual
-        path = self.task_dir(n) / "buffer_manifest.json"
-        if path.exists():
-            return BufferManifest.load(path)  # resume: the buffer pi^{n-1} built, not a new one
-        if n == 0 or not cc.uses_replay:
-            manifest = build_manifest(
-                "none",
-                self.past_data(max(n, 1)) if n else _empty_past(),
-                Budget(0, "frames"),
-                seed=self.seed,
-                task_index=n,
-            )
-        elif cc.buffer.source:
-            manifest = self._manifest_from_source(n)
-        else:
-            past = self.past_data(n)
-            mining = None
-            if cc.needs_miner or cc.miner.measure_concentration:
-                mining = self.mine(n, past)
-            if cc.sampler == "gss":
-                manifest = self._build_gss(n, previous)
-            else:
-                manifest = build_manifest(
-                    cc.sampler,
-                    past,
-                    Budget(cc.buffer.budget, cc.buffer.unit),
-                    seed=self.seed,
-                    task_index=n,
-                    # Task 0's buffer is always empty ("none"); FixedER extends only its own manifests.
-                    previous=previous if previous is not None and previous.sampler == cc.sampler else None,
-                    mining=mining if cc.needs_miner else None,
-                    anchor_share=cc.miner.anchor_share,
-                    removal_share=cc.miner.removal_share,
-                    total_tasks=self.n_tasks,
-                )
-            if mining is not None:
-                self._mining = {n: mining}
-                if self.is_main:
-                    self._write_buffer_stats(n, manifest, past, mining)
-        if self.is_main:
-            manifest.save(path)
-            if cc.buffer.push_to_hub and len(manifest) > 0:
-                self._push_buffer(n, manifest)
-        self._record_rank_digest(n, manifest)
-        return manifest
-
-    def _build_gss(self, n: int, previous):
-        """GSS-Greedy: the frames of task n-1 stream past the previous GSS buffer (see train.baselines)."""
-        from lerobot_anchors.adapters import make_adapter
-        from lerobot_anchors.samplers import Budget, BufferManifest
-        from lerobot_anchors.train.baselines import frame_gradients, gss_greedy
-
-        cc = self.cfg.continual
-        past = self.past_data(n)
-        budget = Budget(cc.buffer.budget, cc.buffer.unit)
-        size = budget.resolve_frames(len(past), past.n_episodes)
-        prev = previous if previous is not None and previous.sampler == "gss" else None
-        kept = np.asarray(prev.indices, dtype=np.int64) if prev is not None else np.zeros(0, np.int64)
-        kept_scores = np.asarray(prev.scores, dtype=float) if prev is not None else np.zeros(0)
-        rng = np.random.default_rng([self.seed, n, 13])
-        stream = rng.permutation(self.frames[self.order[n - 1]].train)[: cc.gss_pool]
-        candidates = np.concatenate([kept, stream])
-        t0 = time.perf_counter()
-        grads = frame_gradients(
-            make_adapter(self.unwrapped),
-            self.unwrapped,
-            self.batch_from_indices,
-            candidates,
-            seed=_task_seed(self.seed, n, 14),
-        )
-        ids, scores = gss_greedy(
-            grads[: len(kept)], kept_scores, grads[len(kept) :], size, seed=_task_seed(self.seed, n, 15)
-        )
-        indices = candidates[ids]
-        pos = {int(g): i for i, g in enumerate(past.indices)}
-        sel = np.array([pos[int(g)] for g in indices], dtype=np.int64)
-        logger.info(
-            "GSS buffer at boundary %d: %d frames from %d candidates in %.1f s",
-            n,
-            len(indices),
-            len(candidates),
-            time.perf_counter() - t0,
-        )
-        return BufferManifest(
-            indices=indices,
-            reasons=np.array(["gss"] * len(indices)),
-            scores=scores,
-            episode_ids=past.episode_ids[sel],
-            task_ids=past.task_ids[sel],
-            sampler="gss",
-            seed=self.seed,
-            task_index=n,
-            budget=budget,
-            meta={"n_candidates": len(candidates), "n_frames_budget": size},
-        )
-
-    def _write_buffer_stats(self, n: int, manifest, past, mining, sample_counts=None) -> None:
-        """Anchor concentration of the buffer (Appendix B.5) against pi^{n-1}'s own anchors.
-
-        With ``sample_counts`` (MIR), over the 40 percent of the buffer sampled most during training.
-        """
-        from lerobot_anchors.eval.metrics import anchor_concentration
-
-        conc = (
-            anchor_concentration(manifest.indices, past.indices, mining.scores, sample_counts=sample_counts)
-            if len(manifest)
-            else float("nan")
-        )
-        atomic_write_json(
-            self.task_dir(n) / "buffer_stats.json",
-            {
-                "task_index": n,
-                "size": len(manifest),
-                "counts": manifest.counts(),
-                "anchor_concentration": conc,
-            },
-        )
-
-    def _record_rank_digest(self, n: int, manifest) -> None:
-        import hashlib
-
-        digest = hashlib.sha256(np.asarray(manifest.indices, dtype=np.int64).tobytes()).hexdigest()
-        atomic_write_json(
-            self.task_dir(n) / "ranks" / f"rank{self.accelerator.process_index}.json",
-            {"rank": self.accelerator.process_index, "n": len(manifest), "sha256": digest},
-        )
-
-    def _source_offsets(self, loaded) -> list[int]:
-        """Where each of the buffer's source datasets starts in this run's global index space."""
-        by_repo = {s.repo_id: s.frame_offset for s in self.sources}
-        offsets = []
-        for src in loaded.provenance.get("sources", []):
-            if src.get("repo_id") not in by_repo:
-                raise ContinualConfigError(
-                    f"--continual.buffer.source={self.cfg.continual.buffer.source} was exported from dataset "
-                    f"'{src.get('repo_id')}', which this run does not train on ({sorted(by_repo)}); pass that "
-                    "dataset with --dataset.repo_id or --continual.datasets."
-                )
-            offsets.append(by_repo[src["repo_id"]])
-        return offsets or [0]
-
-    def _manifest_from_source(self, n: int):
-        """Replay exactly the frames of an exported buffer (those of them that are past at task n)."""
-        from lerobot_anchors.data.export import load_buffer
-        from lerobot_anchors.samplers import Budget, BufferManifest
-
-        source = self.cfg.continual.buffer.source
-        if not hasattr(self, "_loaded_buffer"):
-            self._loaded_buffer = load_buffer(source)
-        loaded = self._loaded_buffer
-        indices = np.asarray(loaded.global_indices(self._source_offsets(loaded)), dtype=np.int64)
-        every_train = np.concatenate([self.frames[t].train for t in self.order])
-        unknown = indices[~np.isin(indices, every_train)]
-        if len(unknown):
-            raise ContinualConfigError(
-                f"--continual.buffer.source={source}: {len(unknown)} of its frames are not training frames of "
-                f"this run (e.g. {unknown[:5].tolist()}); use a buffer exported from a run on the same dataset "
-                "with the same --continual.heldout_episodes and policy windows."
-            )
-        past = self.past_data(n)
-        pos = {int(g): i for i, g in enumerate(past.indices)}
-        keep = np.array([int(g) in pos for g in indices], dtype=bool)
-        if not keep.all():
-            logger.info(
-                "task %d: %d of the source buffer's %d frames are not past frames yet; replaying the rest",
-                n,
-                int((~keep).sum()),
-                len(indices),
-            )
-        sel = np.array([pos[int(g)] for g in indices[keep]], dtype=np.int64)
-        return BufferManifest(
-            indices=indices[keep],
-            reasons=np.asarray(loaded.reasons)[keep],
-            scores=np.asarray(loaded.scores, dtype=float)[keep],
-            episode_ids=past.episode_ids[sel],
-            task_ids=past.task_ids[sel],
-            sampler=f"source:{source}",
-            seed=self.seed,
-            task_index=n,
-            budget=Budget(int(keep.sum()), "frames"),
-        )
-
-    def _push_buffer(self, n: int, manifest) -> None:
-        from lerobot.datasets.factory import resolve_delta_timestamps
-
-        from lerobot_anchors.data.export import export_buffer, push_buffer
-
-        cc = self.cfg.continual
-        repo_id = f"{cc.buffer.push_repo_prefix}_task{n:02d}"
-        root = self.task_dir(n) / "buffer_dataset"
-        if not (root / "meta" / "info.json").exists():
-            export_buffer(
-                self.lerobot_datasets,
-                manifest=manifest,
-                delta_timestamps=resolve_delta_timestamps(self.cfg.policy, self.sources[0].meta),
-                offsets=[s.frame_offset for s in self.sources],
-                repo_id=repo_id,
-                root=root,
-                provenance=self._provenance(n),
-            )
-        push_buffer(root, repo_id)
-
-    def _provenance(self, n: int) -> dict:
-        import lerobot_anchors
-
-        return {
-            "sources": [
-                {"repo_id": s.repo_id, "root": str(s.root) if s.root else None} for s in self.sources
-            ],
-            "task_index": n,
-            "task": self.order[n],
-            "sampler": self.cfg.continual.sampler,
-            "seed": self.seed,
-            "budget": dataclasses.asdict(self.cfg.continual.buffer),
-            "miner": dataclasses.asdict(self.cfg.continual.miner),
-            "policy_checkpoint": str(self.out / "checkpoints" / "last"),
-            "plugin_version": lerobot_anchors.__version__,
-        }
-
-    # -- mining -------------------------------------------------------------------------------------
-
-    def encode(self, indices: np.ndarray, *, level: float | None, seed: int) -> dict[str, np.ndarray]:
-        """Latents (and disagreement) for ``indices``, sharded over ranks and gathered (same everywhere).
-
-        Each frame's denoise noise is seeded by (seed, frame index), so the result does not depend on
-        the batch size or the number of processes.
-        """
-        from accelerate.utils import gather_object
-
-        from lerobot_anchors.adapters import make_adapter
-        from lerobot_anchors.adapters.encode import encode_frames
-
-        world, rank = self.accelerator.num_processes, self.accelerator.process_index
-        local = encode_frames(
-            make_adapter(self.unwrapped),
-            self.data,
-            np.asarray(indices, dtype=np.int64),
-            preprocessor=self.preprocessor,
-            batch_size=self.cfg.continual.miner.batch_size,
-            level=level,
-            generator_seed=seed,
-            shard=(rank, world),
-            progress=self.show_progress,
-        )
-        parts = gather_object([local]) if world > 1 else [local]
-        out: dict[str, np.ndarray] = {}
-        for key in ("latents", "disagreement") if level is not None else ("latents",):
-            rows = [p for p in parts if len(p["positions"])]
-            full = np.empty((len(indices), *rows[0][key].shape[1:]), dtype=rows[0][key].dtype)
-            for p in rows:
-                full[p["positions"]] = p[key]
-            out[key] = full
-        return out
-
-    def mine(self, n: int, past):
-        from lerobot.utils.random_utils import seeded_context
-
-        from lerobot_anchors.anchors import mine_anchors
-
-        cc = self.cfg.continual
-        mc = cc.miner
-        skip = cc.sampler == "anchor_no_disagreement"
-        t0 = time.perf_counter()
-        new = self.frames[self.order[n]].train
-        if mc.max_frames and len(new) > mc.max_frames:
-            rng = np.random.default_rng([self.seed, n, 11])
-            new = np.sort(rng.choice(new, mc.max_frames, replace=False))
-        with seeded_context(_task_seed(self.seed, n, 5)):
-            old_enc = self.encode(past.indices, level=None, seed=self.seed)
-            new_enc = self.encode(new, level=None if skip else mc.denoise_level, seed=self.seed + 1)
-            heldout = None
-            if not skip and mc.disagreement_threshold == "heldout":
-                ho = np.concatenate([self.frames[self.order[j]].heldout for j in range(n)])
-                heldout = self.encode(ho, level=mc.denoise_level, seed=self.seed + 2)["disagreement"]
-        result = mine_anchors(
-            old_enc["latents"],
-            new_enc["latents"],
-            None if skip else new_enc["disagreement"],
-            heldout_disagreement=heldout,
-            top_share=mc.disagreement_top_share,
-            skip_disagreement=skip,
-            k=mc.k,
-            reference_size=mc.reference_size,
-            seed=_task_seed(self.seed, n, 3),
-            progress=self.show_progress,
-        )
-        if self.is_main:
-            self._write_mining_report(n, past, new, old_enc, new_enc, result, time.perf_counter() - t0)
-        return result
-
-    def _write_mining_report(self, n, past, new, old_enc, new_enc, result, seconds) -> None:
-        from lerobot_anchors.eval.plots import plot_latent_pca
-
-        tdir = self.task_dir(n)
-        top = result.anchor_indices[:50]
-        report = {
-            "task_index": n,
-            "task": self.order[n],
-            "sampler": self.cfg.continual.sampler,
-            "seconds": seconds,
-            "n_old": len(past.indices),
-            "n_new": len(new),
-            "summary": result.summary(),
-            "thresholds": result.thresholds,
-            "fallback": result.fallback,
-            "overlap_new_indices": np.asarray(new)[result.overlap_indices],
-            "disagreement_new_indices": np.asarray(new)[result.disagreement_indices],
-            "new_disagreement": new_enc.get("disagreement"),
-            "top_anchors": [
-                {
-                    "index": int(past.indices[i]),
-                    "episode": int(past.episode_ids[i]),
-                    "task": self.order[int(past.task_ids[i])],
-                    "score": float(result.scores[i]),
-                    "frame_index": int(self.data_frame_index(int(past.indices[i]))),
-                }
-                for i in top
-            ],
-        }
-        atomic_write_json(tdir / "mining_report.json", report)
-        try:
-            plot_latent_pca(
-                old_enc["latents"],
-                new_enc["latents"],
-                tdir / "latent_pca.png",
-                overlap_idx=result.overlap_indices,
-                disagreement_idx=result.disagreement_indices,
-                anchor_idx=result.anchor_indices[: max(1, len(result.anchor_indices) // 10)],
-                old_task_ids=past.task_ids,
-                seed=self.seed,
-            )
-        except Exception:  # noqa: BLE001 - a plot must never kill a training run
-            logger.exception("latent PCA plot failed for task %d", n)
-
-    def data_frame_index(self, global_index: int) -> int:
-        for s in reversed(self.sources):
-            if global_index >= s.frame_offset:
-                meta = s.meta
-                local = global_index - s.frame_offset
-                ep_from = np.asarray(meta.episodes["dataset_from_index"])
-                e = int(np.searchsorted(ep_from, local, side="right") - 1)
-                return local - int(ep_from[e])
-        return -1
-
     # -- training -----------------------------------------------------------------------------------
 
     def _optimizer_and_scheduler(self):
@@ -792,7 +440,7 @@ class ContinualRun:
         if resume_ckpt is not None:
             start_step_ckpt, optimizer, scheduler = load_training_state(resume_ckpt, optimizer, scheduler)
         else:
-            set_seed(_task_seed(self.seed, n, 1))
+            set_seed(task_seed(self.seed, n, 1))
         optimizer, scheduler = (
             acc.prepare(optimizer, scheduler) if scheduler else (acc.prepare(optimizer), None)
         )
@@ -909,7 +557,7 @@ class ContinualRun:
             candidates,
             n_select=n_replay,
             lr=float(optimizer.param_groups[0]["lr"]),
-            seed=_task_seed(self.seed, n, 20 + b),
+            seed=task_seed(self.seed, n, 20 + b),
         )
         return [*current.tolist(), *candidates[pos].tolist()]
 
@@ -1010,7 +658,7 @@ class ContinualRun:
         was_training = policy.training
         policy.eval()
         out = {}
-        with seeded_context(_task_seed(self.seed, 0, 9)), torch.no_grad():
+        with seeded_context(task_seed(self.seed, 0, 9)), torch.no_grad():
             for task in tasks:
                 idx = self.frames[task].heldout[:max_frames]
                 if len(idx) == 0:
@@ -1126,13 +774,6 @@ class ContinualRun:
         if unexpected:
             raise RuntimeError(f"checkpoint {ckpt} has unexpected weights {unexpected[:5]}")
         logging.info("Resumed weights from %s", ckpt)
-
-
-def _empty_past():
-    from lerobot_anchors.samplers import PastData
-
-    z = np.zeros(0, dtype=np.int64)
-    return PastData(z, z, z)
 
 
 def run_continual(cfg, accelerator=None) -> dict:
