@@ -37,7 +37,7 @@ def frame_generators(indices: Sequence[int] | np.ndarray, seed: int) -> list[tor
     return gens
 
 
-def _uint8_images_to_float(batch: dict) -> dict:
+def uint8_images_to_float(batch: dict) -> dict:
     """Mirror ``lerobot_train``: uint8 camera tensors become float in [0, 1] before the preprocessor."""
     for key, value in batch.items():
         if key.startswith(IMAGE_PREFIX) and isinstance(value, torch.Tensor) and value.dtype == torch.uint8:
@@ -135,7 +135,7 @@ def encode_frames(
     start = 0
     with tqdm(total=todo.size, desc="encode frames", disable=not progress, unit="frame") as bar:
         for raw in _iter_batches(dataset, todo, batch_size, num_workers):
-            batch = _uint8_images_to_float(dict(raw))
+            batch = uint8_images_to_float(dict(raw))
             if preprocessor is not None:
                 batch = preprocessor(batch)
             if disagreement is None:

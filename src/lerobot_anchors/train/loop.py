@@ -325,7 +325,6 @@ class ContinualRun(BufferBuilding, AnchorMining):
                 )
             )
         self.lerobot_datasets = datasets
-        self.camera_keys = list(meta0.camera_keys)
         if cc.in_memory:
             from lerobot_anchors.data.windows import ConcatWindowDataset
 
@@ -390,10 +389,9 @@ class ContinualRun(BufferBuilding, AnchorMining):
             batch = self.data.get_batch(list(indices))
         else:
             batch = torch.utils.data.default_collate([self.data[int(i)] for i in indices])
-        for key in self.camera_keys:
-            if key in batch and batch[key].dtype == torch.uint8:
-                batch[key] = batch[key].to(dtype=torch.float32) / 255.0
-        return self.preprocessor(batch)
+        from lerobot_anchors.adapters.encode import uint8_images_to_float
+
+        return self.preprocessor(uint8_images_to_float(batch))
 
     def past_data(self, n: int):
         from lerobot_anchors.samplers import PastData
