@@ -13,11 +13,42 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from lerobot_anchors import compat
 from lerobot_anchors.envs import metaworld_pairs as mp
+from lerobot_anchors.envs import metaworld_scenes as scenes
 from lerobot_anchors.envs.common import SuiteConfigError, make_suite
 from lerobot_anchors.envs.conditioning import language_available
+from lerobot_anchors.envs.metaworld_expert import MetaWorldExpert
+from lerobot_anchors.envs.metaworld_sim import MetaWorldPairsGymEnv
 
 PAIR = "drawer-open-v3,drawer-close-v3"
+# LeRobot 0.7 builds the plugin's envs from sim_settings: {task: {0: LocalVectorEnv}}, canonical observation
+# keys, no autoreset. 0.6.1 calls create_envs: {"metaworld_pairs": {i: SyncVectorEnv}}, SAME_STEP autoreset.
+SIM_SETTINGS = compat.make_env_uses_sim_settings()
+
+
+def envs_by_task(envs: dict, tasks: list[str]) -> dict[str, gym.vector.VectorEnv]:
+    """``lerobot.envs.make_env``'s result keyed by task name, on either LeRobot version."""
+    if SIM_SETTINGS:
+        assert list(envs) == tasks and all(list(g) == [0] for g in envs.values())
+        return {t: envs[t][0] for t in tasks}
+    assert list(envs) == ["metaworld_pairs"] and sorted(envs["metaworld_pairs"]) == list(range(len(tasks)))
+    return {t: envs["metaworld_pairs"][i] for i, t in enumerate(tasks)}
+
+
+def env_state_key() -> str:
+    return "observation.environment_state" if SIM_SETTINGS else "environment_state"
+
+
+def task_of_entry(entry: dict, tasks: list[str]) -> str:
+    """The task of one ``eval_policy_all`` ``per_task`` entry (group = task on 0.7, position on 0.6.1)."""
+    return entry["task_group"] if SIM_SETTINGS else tasks[entry["task_id"]]
+
+
+def close_all(envs: dict) -> None:
+    for group in envs.values():
+        for vec in group.values():
+            vec.close()
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +72,7 @@ def run_episode(suite, env, seed: int, policy: str = "expert", max_steps: int | 
 
 
 def test_every_default_task_expert_succeeds_from_mid_states(suite):
-    assert suite.task_names() == list(mp.DEFAULT_TASKS)
+    assert suite.task_names() == list(scenes.DEFAULT_TASKS)
     for task in suite.task_names():
         env = suite.make_env(task)
         results = [run_episode(suite, env, seed) for seed in range(20)]
@@ -55,7 +86,7 @@ def test_every_default_task_expert_succeeds_from_mid_states(suite):
 
 
 def test_start_range_lies_between_the_success_regions():
-    for scene in mp.SCENES.values():
+    for scene in scenes.SCENES.values():
         lo, hi = scene.joint_range
         (a_lo, a_hi), (b_lo, b_hi) = (scene.success_at_rest[t] for t in scene.tasks)
         regions = sorted([(a_lo, a_hi), (b_lo, b_hi)])
@@ -64,7 +95,7 @@ def test_start_range_lies_between_the_success_regions():
 
 def test_pair_observations_match_at_reset_and_only_conditioning_differs(suite):
     n_cond = len(suite.task_names())
-    for pair in mp.DEFAULT_PAIRS:
+    for pair in scenes.DEFAULT_PAIRS:
         envs = [suite.make_env(t) for t in pair]
         starts = []
         for seed in (0, 1, 7):
@@ -84,7 +115,7 @@ def test_pair_observations_match_at_reset_and_only_conditioning_differs(suite):
         again, _ = envs[0].reset(seed=0)
         np.testing.assert_array_equal(again["environment_state"][:-n_cond], starts[0])
         # The joint sits in the scene's intermediate range, not at a stock (task-revealing) start.
-        lo, hi = mp.TASK_TO_SCENE[pair[0]].joint_range
+        lo, hi = scenes.TASK_TO_SCENE[pair[0]].joint_range
         assert all(lo <= s[3] <= hi for s in starts)
         for e in envs:
             e.close()
@@ -103,7 +134,7 @@ def test_env_and_dataset_features_agree(suite):
     }
     assert set(from_env) == {"observation.state", "observation.environment_state", "action"}
     env_dim = ds_features["observation.environment_state"]["shape"][0]
-    assert env_dim == 3 + 1 + 1 + len(mp.DEFAULT_TASKS)
+    assert env_dim == 3 + 1 + 1 + len(scenes.DEFAULT_TASKS)
     assert len(ds_features["observation.environment_state"]["names"]) == env_dim
     obs, _ = suite.make_env("window-close-v3").reset(seed=3)
     assert obs["agent_pos"].shape == ds_features["observation.state"]["shape"]
@@ -116,25 +147,26 @@ def test_env_and_dataset_features_agree(suite):
 
 def test_vector_envs_expose_task_text_success_and_horizon_through_wrappers():
     from lerobot.envs.factory import make_env
-    from lerobot.envs.utils import FreezeAfterEpisodeEnd
 
+    tasks = PAIR.split(",")
     cfg = mp.MetaWorldPairsEnv(task=PAIR, episode_length=5)
     envs = make_env(cfg, n_envs=2)
-    assert list(envs) == ["metaworld_pairs"] and sorted(envs["metaworld_pairs"]) == [0, 1]
-    for i, vec in envs["metaworld_pairs"].items():
+    for task, vec in envs_by_task(envs, tasks).items():
         assert vec.num_envs == 2
-        assert list(vec.call("task_description")) == [mp.task_description(PAIR.split(",")[i])] * 2
+        obs, _ = vec.reset(seed=[0, 1])  # LeRobot 0.7 reports the task text only after a reset
+        assert list(vec.call("task_description")) == [scenes.task_description(task)] * 2
         assert vec.call("_max_episode_steps")[0] == 5
-        obs, _ = vec.reset(seed=[0, 1])
-        assert obs["environment_state"].shape == (2, 7)
+        assert obs[env_state_key()].shape == (2, 7)
         for _ in range(5):
             obs, _, term, trunc, info = vec.step(np.zeros((2, 4), np.float32))
         assert trunc.all() and not term.any()
-        # SAME_STEP autoreset: the truncating step reports is_success in final_info, where rollout reads it.
-        assert "final_info" in info and list(info["final_info"]["is_success"]) == [False, False]
-        vec.close()
-    # Stacked gymnasium 1.x wrappers (as LeRobot's async path adds) still reach the attribute.
-    wrapped = gym.wrappers.TimeLimit(FreezeAfterEpisodeEnd(mp.MetaWorldPairsGymEnv("drawer-open-v3")), 10)
+        # 0.6.1 (SAME_STEP autoreset): the truncating step reports is_success in final_info, where rollout
+        # reads it; 0.7 (no autoreset): in info itself.
+        final = info["is_success"] if SIM_SETTINGS else info["final_info"]["is_success"]
+        assert list(final) == [False, False]
+    close_all(envs)
+    # Stacked gymnasium 1.x wrappers (as LeRobot's async paths add) still reach the attribute.
+    wrapped = gym.wrappers.TimeLimit(gym.wrappers.OrderEnforcing(MetaWorldPairsGymEnv("drawer-open-v3")), 10)
     vec = gym.vector.SyncVectorEnv([lambda: wrapped])
     assert vec.call("task_description") == ("open the drawer",)
     vec.close()
@@ -147,7 +179,7 @@ def test_bad_input_names_the_argument_and_the_fix():
         mp.MetaWorldPairsEnv(conditioning="bits")
     with pytest.raises(SuiteConfigError, match="more than once"):
         mp.MetaWorldPairsSuite(tasks="drawer-open-v3,drawer-open-v3")
-    env = mp.MetaWorldPairsGymEnv("drawer-open-v3")
+    env = MetaWorldPairsGymEnv("drawer-open-v3")
     with pytest.raises(RuntimeError, match="reset"):
         env.step(np.zeros(4))
     env.reset(seed=0)
@@ -168,7 +200,7 @@ def test_any_metaworld_task_can_be_listed():
     assert suite.task_description("button-press-v3") == "press a button"
 
 
-@pytest.mark.skipif(not language_available(), reason="offline sentence model not installed")
+@pytest.mark.skipif(not language_available(), reason="the [language] extra is not installed")
 def test_language_conditioning_appends_the_instruction_embedding():
     cfg = mp.MetaWorldPairsEnv(task=PAIR, conditioning="language")
     assert cfg.features["environment_state"].shape == (5 + 384,)
@@ -245,6 +277,7 @@ def test_generated_pair_dataset_trains_diffusion_and_evaluates_through_lerobot(t
 
     env_cfg = mp.MetaWorldPairsEnv(task=PAIR, episode_length=12)
     envs = make_env(env_cfg, n_envs=2)
+    envs_by_task(envs, tasks)  # the shape of make_env's result on this LeRobot
     _, env_post = make_env_pre_post_processors(env_cfg, cfg)
     recorder = RecordTask()
     out = eval_policy_all(
@@ -257,8 +290,8 @@ def test_generated_pair_dataset_trains_diffusion_and_evaluates_through_lerobot(t
         n_episodes=2,
         start_seed=0,
     )
-    per_task = {t["task_id"]: t["metrics"]["successes"] for t in out["per_task"]}
-    assert sorted(per_task) == [0, 1] and all(len(s) == 2 for s in per_task.values())
+    per_task = {task_of_entry(t, tasks): t["metrics"]["successes"] for t in out["per_task"]}
+    assert sorted(per_task) == sorted(tasks) and all(len(s) == 2 for s in per_task.values())
     assert out["overall"]["n_episodes"] == 4
     assert set(recorder.seen) == {"open the drawer", "close the drawer"}
 
@@ -281,11 +314,12 @@ def test_pixel_observations_are_task_agnostic_and_features_match():
     assert from_env == from_ds and from_env["observation.image"][1] == (3, 32, 32)
 
 
-def make_expert_policy(envs: dict[int, gym.vector.SyncVectorEnv]):
+def make_expert_policy(by_task: dict[str, gym.vector.VectorEnv]):
     """The shipped experts as a LeRobot ``PreTrainedPolicy`` for ``eval_policy_all`` (a scripted oracle).
 
     The task is read from the one-hot conditioning of the observation batch, as a learned policy must;
-    the expert itself reads the privileged MetaWorld state of that task's sub-envs.
+    the expert itself reads the privileged MetaWorld state of that task's single envs (a ``SyncVectorEnv``'s
+    ``envs`` on 0.6.1, a sync ``LocalVectorEnv``'s ``_envs``, built by its reset, on 0.7).
     """
     import torch
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
@@ -308,10 +342,11 @@ def make_expert_policy(envs: dict[int, gym.vector.SyncVectorEnv]):
             return self.select_action(batch)[:, None]
 
         def select_action(self, batch: dict) -> torch.Tensor:
-            cond = batch["observation.environment_state"][:, -len(envs) :]
+            cond = batch["observation.environment_state"][:, -len(by_task) :]
             (task_id,) = set(cond.argmax(dim=1).tolist())
-            subs = envs[task_id].envs
-            return torch.from_numpy(np.stack([mp.MetaWorldExpert(e.unwrapped.task)(e, None) for e in subs]))
+            vec = list(by_task.values())[task_id]
+            subs = vec.envs if hasattr(vec, "envs") else vec._envs
+            return torch.from_numpy(np.stack([MetaWorldExpert(e.unwrapped.task)(e, None) for e in subs]))
 
     return ExpertPolicy(DiffusionConfig(device="cpu"))
 
@@ -326,17 +361,18 @@ def test_lerobot_eval_counts_expert_successes_per_task():
     )
     from lerobot.scripts.lerobot_eval import eval_policy_all
 
-    envs = make_env(mp.MetaWorldPairsEnv(task="door-lock-v3,door-unlock-v3"), n_envs=2)
+    tasks = ["door-lock-v3", "door-unlock-v3"]
+    envs = make_env(mp.MetaWorldPairsEnv(task=",".join(tasks)), n_envs=2)
     identity = PolicyProcessorPipeline(steps=[])
     identity_action = PolicyProcessorPipeline(
         steps=[], to_transition=policy_action_to_transition, to_output=transition_to_policy_action
     )
-    policy = make_expert_policy(envs["metaworld_pairs"])
+    policy = make_expert_policy(envs_by_task(envs, tasks))
     out = eval_policy_all(
         envs, policy, identity, identity, identity, identity_action, n_episodes=2, start_seed=0
     )
-    per_task = {t["task_id"]: t["metrics"]["successes"] for t in out["per_task"]}
-    assert per_task == {0: [True, True], 1: [True, True]}
+    per_task = {task_of_entry(t, tasks): t["metrics"]["successes"] for t in out["per_task"]}
+    assert per_task == {"door-lock-v3": [True, True], "door-unlock-v3": [True, True]}
     assert out["overall"]["pc_success"] == 100.0
 
 

@@ -7,8 +7,10 @@ import logging
 
 logger = logging.getLogger(__name__)
 
-# Modules whose import registers ``@EnvConfig.register_subclass(...)`` types. They import gym
-# packages lazily, so registering costs only the dataclass definitions.
+# Modules whose import registers ``@EnvConfig.register_subclass(...)`` types. They import no simulator
+# (MuJoCo, gymnasium-robotics, MetaWorld are the optional extras ``[fetch]``/``[metaworld]``, imported
+# when an env is built), so registering costs only the dataclass definitions and works without the extras:
+# using a type without its extra fails while parsing, with the install command (``envs/extras.py``).
 ENV_MODULES = ("lerobot_anchors.envs.fetch_goals", "lerobot_anchors.envs.metaworld_pairs")
 
 

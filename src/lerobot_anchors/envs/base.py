@@ -2,8 +2,8 @@
 
 A suite is a family of tasks that share one MuJoCo scene (homogeneous tasks) and differ only in what
 the policy is asked to do. It provides single (non-vector) gymnasium envs that emit LeRobot-style
-observations, and a scripted expert per task. Both the generator (``data/generate.py``) and the
-``EnvConfig.create_envs`` of each suite are written against this protocol only.
+observations, and a scripted expert per task. Both the generator (``data/generate.py``) and the LeRobot
+env types (``envs/lerobot_env.py``, on every supported LeRobot) are written against this protocol only.
 """
 
 from __future__ import annotations
@@ -22,6 +22,10 @@ class ScriptedSuite(Protocol):
     name: str  # the env type, e.g. "fetch_goals"
     fps: int
     episode_length: int  # max steps per episode
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """HWC shape of a single env's ``render()`` (LeRobot 0.7 records eval videos from it)."""
 
     def task_names(self) -> list[str]:
         """Short task names in conditioning-vocabulary order (one-hot position = list position)."""

@@ -1,4 +1,4 @@
-"""``fetch_goals``: ten hidden-goal block tasks on one Fetch table, and its LeRobot env type.
+"""``fetch_goals``: the suite and the LeRobot env type over the hidden-goal Fetch tasks (``fetch_tasks``).
 
 One table, one block, one start distribution (the block within ``±block_range`` of the point under the
 gripper). Tasks differ only by the goal, which the policy never sees: it knows the task only through the
@@ -6,112 +6,41 @@ conditioning vector appended to ``environment_state``. So, for the same seed, tw
 same observation (up to conditioning) and the expert's first actions differ — exactly the overlap that
 continual learning has to protect.
 
-Axes (the robot looks along +x): ``far`` = +x, ``near`` = -x, ``left`` = +y, ``right`` = -y.
-
 This module is imported by every LeRobot command (through the plugin), so it only defines data and the
-``EnvConfig`` dataclass: gymnasium-robotics and MuJoCo are imported in :mod:`fetch_sim` when an env is
-built.
+``EnvConfig`` dataclass: gymnasium-robotics and MuJoCo (the ``[fetch]`` extra) are imported in
+:mod:`fetch_sim` when an env is built, and checked for when a suite is configured.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import numpy as np
 from lerobot.configs import PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
-from lerobot_anchors.envs.common import (
-    ScriptedEnvConfigMixin,
-    SuiteConfigError,
-    check_choice,
-    env_policy_features,
-    parse_tasks,
-    register_suite,
+from lerobot_anchors.envs.common import SuiteConfigError, check_choice, parse_tasks, register_suite
+from lerobot_anchors.envs.conditioning import check_conditioning, conditioning_dim, conditioning_names
+from lerobot_anchors.envs.extras import require_extra
+from lerobot_anchors.envs.fetch_tasks import (
+    ACTION_NAMES,
+    AGENT_POS_DIM,
+    AGENT_POS_NAMES,
+    BLOCK_STATE_DIM,
+    BLOCK_STATE_NAMES,
+    CONFLICTING_PAIRS,
+    FETCH_FPS,
+    OBS_TYPES,
+    SUITE_NAME,
+    TASK_NAMES,
+    TASKS,
+    FetchTask,
+    goal_position,
 )
-from lerobot_anchors.envs.conditioning import CONDITIONINGS, conditioning_dim, conditioning_names
+from lerobot_anchors.envs.lerobot_env import ScriptedEnvConfigMixin, env_policy_features
 
 if TYPE_CHECKING:  # pragma: no cover
     from lerobot_anchors.envs.base import Expert
-
-SUITE_NAME = "fetch_goals"
-FETCH_FPS = 25  # 20 MuJoCo substeps of 2 ms per env step
-AGENT_POS_DIM = 10
-BLOCK_STATE_DIM = 15
-OBS_TYPES: tuple[str, ...] = ("state", "pixels_agent_pos")
-
-AGENT_POS_NAMES = [
-    "grip_x", "grip_y", "grip_z", "finger_l", "finger_r",
-    "grip_vx", "grip_vy", "grip_vz", "finger_l_vel", "finger_r_vel",
-]  # fmt: skip
-BLOCK_STATE_NAMES = [
-    "block_x", "block_y", "block_z", "block_rel_x", "block_rel_y", "block_rel_z",
-    "block_rot_x", "block_rot_y", "block_rot_z", "block_vx", "block_vy", "block_vz",
-    "block_wx", "block_wy", "block_wz",
-]  # fmt: skip
-ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
-
-
-@dataclass(frozen=True)
-class FetchTask:
-    """A goal as an offset: from the block's start position (``anchor='block'``) or from the table point
-    under the gripper at the block's resting height (``anchor='centre'``)."""
-
-    name: str
-    kind: str  # "push" (block stays on the table) or "carry" (grasp and lift)
-    offset: tuple[float, float, float]
-    description: str
-    anchor: str = "block"
-
-
-_TASK_LIST = [
-    FetchTask("push_left", "push", (0.0, 0.12, 0.0), "push the block to the left"),
-    FetchTask("push_right", "push", (0.0, -0.12, 0.0), "push the block to the right"),
-    FetchTask("push_far", "push", (0.12, 0.0, 0.0), "push the block away from the robot"),
-    FetchTask("push_near", "push", (-0.12, 0.0, 0.0), "push the block towards the robot"),
-    FetchTask("push_far_left", "push", (0.1, 0.1, 0.0), "push the block away from the robot and to the left"),
-    FetchTask(
-        "push_near_right", "push", (-0.1, -0.1, 0.0), "push the block towards the robot and to the right"
-    ),
-    FetchTask(
-        "lift_center", "carry", (0.0, 0.0, 0.15), "lift the block above the centre of the table", "centre"
-    ),
-    FetchTask(
-        "place_left_high", "carry", (0.0, 0.12, 0.12), "pick up the block and hold it high on the left"
-    ),
-    FetchTask(
-        "place_right_high", "carry", (0.0, -0.12, 0.12), "pick up the block and hold it high on the right"
-    ),
-    FetchTask(
-        "place_far_high", "carry", (0.12, 0.0, 0.12), "pick up the block and hold it high away from the robot"
-    ),
-]
-TASKS: dict[str, FetchTask] = {t.name: t for t in _TASK_LIST}
-TASK_NAMES: tuple[str, ...] = tuple(TASKS)
-
-# Pairs whose expert actions differ from the very first step although their observations at reset are
-# identical (same seed, conditioning aside): opposite push directions, opposite place sides, and a push
-# vs a grasp towards the same side. Training on one then the other overwrites the shared start states.
-CONFLICTING_PAIRS: tuple[tuple[str, str], ...] = (
-    ("push_left", "push_right"),
-    ("push_far", "push_near"),
-    ("push_far_left", "push_near_right"),
-    ("place_left_high", "place_right_high"),
-    ("push_left", "place_left_high"),
-    ("push_far", "place_far_high"),
-)
-
-
-def goal_position(task: str, block_start: np.ndarray, gripper_start: np.ndarray, rest_z: float) -> np.ndarray:
-    """The hidden goal of ``task`` (deterministic: no random draw, so every task's reset consumes the same
-    random numbers)."""
-    spec = TASKS[task]
-    if spec.anchor == "centre":
-        base = np.array([gripper_start[0], gripper_start[1], rest_z], dtype=np.float64)
-    else:
-        base = np.asarray(block_start, dtype=np.float64)
-    return base + np.asarray(spec.offset, dtype=np.float64)
 
 
 @register_suite(SUITE_NAME)
@@ -131,10 +60,12 @@ class FetchGoalsSuite:
     image_size: int = 84
     name: str = SUITE_NAME
     fps: int = FETCH_FPS
+    robot_type: ClassVar[str] = "fetch"  # LeRobot 0.7's sim settings (not a suite option)
 
     def __post_init__(self) -> None:
+        require_extra("fetch", f"--suite={SUITE_NAME}")
         self.tasks = parse_tasks(self.tasks, TASK_NAMES, flag="--env.task")
-        check_choice("conditioning", self.conditioning, CONDITIONINGS)
+        check_conditioning(self.conditioning, "conditioning")
         check_choice("obs_type", self.obs_type, OBS_TYPES)
         if not 0 < self.block_range <= 0.1:
             raise SuiteConfigError(
@@ -149,6 +80,11 @@ class FetchGoalsSuite:
 
     def task_names(self) -> list[str]:
         return list(self.tasks)
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        """Shape of ``render()`` (and of ``pixels``): HWC."""
+        return (self.image_size, self.image_size, 3)
 
     def task_description(self, task: str) -> str:
         if task not in TASKS:
@@ -220,6 +156,9 @@ class FetchGoalsEnv(ScriptedEnvConfigMixin, EnvConfig):
     features_map: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        # The extras first, naming this command's flags; then the suite validates every option.
+        require_extra("fetch", f"--env.type={SUITE_NAME}")
+        check_conditioning(self.conditioning, "--env.conditioning")
         self.init_suite_features()
 
     def suite_kwargs(self) -> dict[str, Any]:
@@ -236,7 +175,7 @@ class FetchGoalsEnv(ScriptedEnvConfigMixin, EnvConfig):
 
 def _register_gym_id() -> None:
     """``gym.make("lerobot_anchors/FetchGoals-v0", task=..., task_names=[...])`` for direct gym users;
-    LeRobot itself goes through ``FetchGoalsEnv.create_envs``."""
+    LeRobot itself goes through ``FetchGoalsEnv`` (``envs/lerobot_env.py``)."""
     import gymnasium as gym
 
     gym_id = "lerobot_anchors/FetchGoals-v0"
@@ -249,6 +188,7 @@ def _register_gym_id() -> None:
 _register_gym_id()
 
 __all__ = [
+    "BLOCK_STATE_DIM",
     "CONFLICTING_PAIRS",
     "FetchGoalsEnv",
     "FetchGoalsSuite",

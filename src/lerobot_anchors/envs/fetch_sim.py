@@ -22,7 +22,6 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")  # headless offscreen rendering; must precede the mujoco import
 
 from collections.abc import Sequence  # noqa: E402
-from types import SimpleNamespace  # noqa: E402
 from typing import Any  # noqa: E402
 
 import gymnasium as gym  # noqa: E402
@@ -30,10 +29,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv  # noqa: E402
-from gymnasium_robotics.utils import mujoco_utils  # noqa: E402
 
+from lerobot_anchors import compat  # noqa: E402
 from lerobot_anchors.envs.conditioning import conditioning_vector  # noqa: E402
-from lerobot_anchors.envs.fetch_goals import (  # noqa: E402
+from lerobot_anchors.envs.fetch_tasks import (  # noqa: E402
     AGENT_POS_DIM,
     BLOCK_STATE_DIM,
     FETCH_FPS,
@@ -41,61 +40,10 @@ from lerobot_anchors.envs.fetch_goals import (  # noqa: E402
     goal_position,
 )
 
-# ---------------------------------------------------------------------------------------------------
-# mujoco >= 4 compatibility for gymnasium-robotics 1.4's joint helpers
-# ---------------------------------------------------------------------------------------------------
-# ``mujoco_utils.set_joint_qpos`` & co. test ``joint_type in (mjJNT_HINGE, mjJNT_SLIDE)``; with mujoco 4
-# ``mjtJoint.mjJNT_SLIDE == np.int32(2)`` is False, so the stock Fetch envs fail at construction with an
-# AssertionError. These replacements compare plain ints. They are used only by our subclass (through
-# its ``_utils``), not patched into gymnasium-robotics.
-
-_JNT_NQ = {int(mujoco.mjtJoint.mjJNT_FREE): 7, int(mujoco.mjtJoint.mjJNT_BALL): 4}
-_JNT_NV = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}
-
-
-def _joint(model: Any, name: str) -> int:
-    joint_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
-    if joint_id == -1:
-        raise KeyError(f"Joint {name!r} is not part of the model.")
-    return joint_id
-
-
-def _get_joint_qpos(model: Any, data: Any, name: str) -> np.ndarray:
-    j = _joint(model, name)
-    a = model.jnt_qposadr[j]
-    return data.qpos[a : a + _JNT_NQ.get(int(model.jnt_type[j]), 1)].copy()
-
-
-def _get_joint_qvel(model: Any, data: Any, name: str) -> np.ndarray:
-    j = _joint(model, name)
-    a = model.jnt_dofadr[j]
-    return data.qvel[a : a + _JNT_NV.get(int(model.jnt_type[j]), 1)].copy()
-
-
-def _set_joint_qpos(model: Any, data: Any, name: str, value: Any) -> None:
-    j = _joint(model, name)
-    a = model.jnt_qposadr[j]
-    n = _JNT_NQ.get(int(model.jnt_type[j]), 1)
-    data.qpos[a : a + n] = np.asarray(value, dtype=np.float64).reshape(n)
-
-
-def _robot_get_obs(model: Any, data: Any, joint_names: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
-    names = [n for n in joint_names if n.startswith("robot")]
-    if data.qpos is None or not names:
-        return np.zeros(0), np.zeros(0)
-    return (
-        np.squeeze(np.array([_get_joint_qpos(model, data, n) for n in names])),
-        np.squeeze(np.array([_get_joint_qvel(model, data, n) for n in names])),
-    )
-
-
-_COMPAT_UTILS = SimpleNamespace(
-    **{k: getattr(mujoco_utils, k) for k in dir(mujoco_utils) if not k.startswith("__")},
-)
-_COMPAT_UTILS.get_joint_qpos = _get_joint_qpos
-_COMPAT_UTILS.get_joint_qvel = _get_joint_qvel
-_COMPAT_UTILS.set_joint_qpos = _set_joint_qpos
-_COMPAT_UTILS.robot_get_obs = _robot_get_obs
+# gymnasium-robotics' joint helpers, or (under MuJoCo >= 3.12, where they fail) int-comparing copies of
+# them: ``compat.fetch_mujoco_utils``. Used only by our subclass (through its ``_utils``), never patched
+# into gymnasium-robotics.
+_UTILS = compat.fetch_mujoco_utils()
 
 # A camera framing the table top for the (optional) policy images and eval videos.
 CAMERA_CONFIG = {"distance": 1.0, "azimuth": 135.0, "elevation": -35.0, "lookat": np.array([1.34, 0.75, 0.5])}
@@ -114,7 +62,7 @@ class HiddenGoalFetchEnv(MujocoFetchPickAndPlaceEnv):
     # gymnasium-robotics assigns ``self._utils = mujoco_utils`` in its constructor; keep ours instead.
     @property
     def _utils(self) -> Any:
-        return _COMPAT_UTILS
+        return _UTILS
 
     @_utils.setter
     def _utils(self, value: Any) -> None:
@@ -130,9 +78,9 @@ class HiddenGoalFetchEnv(MujocoFetchPickAndPlaceEnv):
         xy = self.initial_gripper_xpos[:2] + self.np_random.uniform(
             -self._block_range, self._block_range, size=2
         )
-        qpos = _get_joint_qpos(self.model, self.data, "object0:joint")
+        qpos = _UTILS.get_joint_qpos(self.model, self.data, "object0:joint")
         qpos[:2] = xy
-        _set_joint_qpos(self.model, self.data, "object0:joint", qpos)
+        _UTILS.set_joint_qpos(self.model, self.data, "object0:joint", qpos)
         mujoco.mj_forward(self.model, self.data)
         self.block_start = np.array([xy[0], xy[1], self.height_offset])
         return True
@@ -176,16 +124,9 @@ class FetchGoalsTaskEnv(gym.Env):
         self.obs_type = obs_type
         self.render_mode = render_mode
         self._cond = conditioning_vector(conditioning, list(task_names), task, self.task_description)
-        self.sim = HiddenGoalFetchEnv(
-            task, block_range=block_range, render_mode="rgb_array", width=image_size, height=image_size
-        )
-        model = self.sim.model
-        target = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "target0")
-        model.site_rgba[target, 3] = 0.0  # the goal must not be visible in images
-        mocap = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "robot0:mocap")
-        model.geom_rgba[model.geom_bodyid == mocap, 3] = 0.0  # the mocap's 1 m crosshair geoms
-        model.vis.quality.shadowsize = 0  # cheap CPU rendering: no shadows, no MSAA
-        model.vis.quality.offsamples = 0
+        self._sim_kwargs = {"block_range": block_range, "image_size": image_size}
+        self._sim: HiddenGoalFetchEnv | None = None  # built on first use (``sim``)
+        self._scratch: Any = None  # an MjData for render_view
         self._t = 0
 
         env_dim = BLOCK_STATE_DIM + self._cond.shape[0]
@@ -198,6 +139,31 @@ class FetchGoalsTaskEnv(gym.Env):
         self.observation_space = spaces.Dict(obs_spaces)
         self.action_space = spaces.Box(-1.0, 1.0, (4,), dtype=np.float32)
 
+    @property
+    def sim(self) -> HiddenGoalFetchEnv:
+        """The MuJoCo Fetch env, built on first use: constructing this env costs no physics, so LeRobot 0.7
+        (which builds every task's envs to collect their factories) and vector envs of tasks that are never
+        evaluated stay cheap. Its constructor draws no random numbers and ``reset(seed=...)`` reseeds it, so
+        the observations of a seeded episode do not depend on when it was built."""
+        if self._sim is None:
+            size = self._sim_kwargs["image_size"]
+            sim = HiddenGoalFetchEnv(
+                self.task,
+                block_range=self._sim_kwargs["block_range"],
+                render_mode="rgb_array",
+                width=size,
+                height=size,
+            )
+            model = sim.model
+            target = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "target0")
+            model.site_rgba[target, 3] = 0.0  # the goal must not be visible in images
+            mocap = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "robot0:mocap")
+            model.geom_rgba[model.geom_bodyid == mocap, 3] = 0.0  # the mocap's 1 m crosshair geoms
+            model.vis.quality.shadowsize = 0  # cheap CPU rendering: no shadows, no MSAA
+            model.vis.quality.offsamples = 0
+            self._sim = sim
+        return self._sim
+
     # -- privileged state for the scripted expert (never part of the observation) --
     @property
     def goal(self) -> np.ndarray:
@@ -205,17 +171,17 @@ class FetchGoalsTaskEnv(gym.Env):
 
     @property
     def block_pos(self) -> np.ndarray:
-        return mujoco_utils.get_site_xpos(self.sim.model, self.sim.data, "object0").copy()
+        return _UTILS.get_site_xpos(self.sim.model, self.sim.data, "object0").copy()
 
     @property
     def gripper_pos(self) -> np.ndarray:
-        return mujoco_utils.get_site_xpos(self.sim.model, self.sim.data, "robot0:grip").copy()
+        return _UTILS.get_site_xpos(self.sim.model, self.sim.data, "robot0:grip").copy()
 
     @property
     def finger_width(self) -> float:
         return float(
-            np.sum(_get_joint_qpos(self.sim.model, self.sim.data, "robot0:l_gripper_finger_joint"))
-            + np.sum(_get_joint_qpos(self.sim.model, self.sim.data, "robot0:r_gripper_finger_joint"))
+            np.sum(_UTILS.get_joint_qpos(self.sim.model, self.sim.data, "robot0:l_gripper_finger_joint"))
+            + np.sum(_UTILS.get_joint_qpos(self.sim.model, self.sim.data, "robot0:r_gripper_finger_joint"))
         )
 
     def is_success(self) -> bool:
@@ -251,5 +217,23 @@ class FetchGoalsTaskEnv(gym.Env):
     def render(self) -> np.ndarray:
         return np.ascontiguousarray(self.sim.render(), dtype=np.uint8)
 
+    def render_view(self) -> np.ndarray:
+        """``render()`` that leaves the physics exactly as it was (LeRobot 0.7's eval view).
+
+        gymnasium-robotics' render runs ``mj_forward`` to place the target marker, which refreshes the body
+        positions that the next step's mocap reset reads, so an episode rendered every step drifts from an
+        unrendered one by ~5e-4 within a few steps. The simulator data is copied aside and restored.
+        (``pixels_agent_pos`` observations keep rendering through ``render()``: their datasets were made so.)
+        """
+        sim = self.sim
+        if self._scratch is None:
+            self._scratch = mujoco.MjData(sim.model)
+        mujoco.mj_copyData(self._scratch, sim.model, sim.data)
+        frame = self.render()
+        mujoco.mj_copyData(sim.data, sim.model, self._scratch)
+        return frame
+
     def close(self) -> None:
-        self.sim.close()
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None

@@ -4,6 +4,11 @@ Why fresh envs every time: ``eval_policy_all`` closes every env it evaluates, so
 its own with ``make_env`` (as ``lerobot_train`` does). Why a seeded context: evaluation samples the
 diffusion noise from torch's global RNG; forking it keeps evaluation reproducible *and* leaves the
 training RNG untouched, so a resumed run trains exactly like an uninterrupted one.
+
+Envs are always built with the installed LeRobot's own ``lerobot.envs.make_env``, which accepts the
+plugin's env types on both supported versions (``envs/lerobot_env.py``: ``create_envs`` on 0.6.1,
+``sim_settings`` on 0.7). Only the shape of its result differs — ``{suite: {i: env}}`` vs
+``{task: {0: env}}`` — so tasks are found by the text each env reports, never by position.
 """
 
 from __future__ import annotations
@@ -27,6 +32,10 @@ class EnvTask:
 
 
 def _call_task_description(vec_env) -> str:
+    """The instruction ``vec_env`` reports, read after a ``reset()``: LeRobot 0.7's ``LocalVectorEnv``
+    knows it only from a reset (before one, ``call`` raises), and for 0.6.1's vector envs the reset is
+    harmless (every evaluation resets with its own seeds)."""
+    vec_env.reset(seed=0)
     for attr in ("task_description", "task"):
         try:
             values = vec_env.call(attr)
@@ -38,7 +47,11 @@ def _call_task_description(vec_env) -> str:
 
 
 def discover_env_tasks(env_cfg) -> dict[str, EnvTask]:
-    """Map each env task's text (as LeRobot's eval reads it) to its (group, id)."""
+    """Map each env task's text (as LeRobot's eval reads it) to its (group, id).
+
+    Builds (and resets) one env per task, once per run, to read the text through the same ``call`` that
+    ``eval_policy_all`` uses.
+    """
     from lerobot.envs import close_envs, make_env
 
     envs = make_env(env_cfg, n_envs=1, use_async_envs=False)

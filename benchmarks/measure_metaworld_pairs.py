@@ -1,6 +1,6 @@
 """Measure the ``metaworld_pairs`` experts: the numbers in ``docs/suites_metaworld.md``.
 
-``python -m lerobot_anchors.envs.metaworld_measure --episodes 100`` prints, per task, the expert's success
+``python benchmarks/measure_metaworld_pairs.py --episodes 100`` prints, per task, the expert's success
 rate and steps to success from the shared intermediate starts, a do-nothing baseline, the object travel
 each task needs at least, the wall time per episode, and, per pair, how different the two experts' first
 actions are on the identical start observation (the conflict the policy must resolve from conditioning).
@@ -18,7 +18,8 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from tqdm import tqdm
 
-from lerobot_anchors.envs import metaworld_pairs as mp
+from lerobot_anchors.envs.metaworld_pairs import MetaWorldPairsSuite
+from lerobot_anchors.envs.metaworld_scenes import DEFAULT_TASKS, TASK_TO_SCENE, pairs_in
 
 logger = logging.getLogger(__name__)
 
@@ -45,7 +46,7 @@ class PairStats:
 
 def min_travel(task: str) -> float | None:
     """The smallest joint distance from the scene's start range to ``task``'s success region at rest."""
-    scene = mp.TASK_TO_SCENE.get(task)
+    scene = TASK_TO_SCENE.get(task)
     if scene is None:
         return None
     lo, hi = scene.joint_range
@@ -54,7 +55,7 @@ def min_travel(task: str) -> float | None:
 
 
 def measure_task(
-    suite: mp.MetaWorldPairsSuite, task: str, episodes: int, seed0: int = 0, noop_episodes: int = 10
+    suite: MetaWorldPairsSuite, task: str, episodes: int, seed0: int = 0, noop_episodes: int = 10
 ) -> TaskStats:
     env = suite.make_env(task)
     successes, steps = [], []
@@ -95,7 +96,7 @@ def measure_task(
     )
 
 
-def measure_pair(suite: mp.MetaWorldPairsSuite, pair: Sequence[str], seeds: Sequence[int]) -> PairStats:
+def measure_pair(suite: MetaWorldPairsSuite, pair: Sequence[str], seeds: Sequence[int]) -> PairStats:
     """Run both experts from the same start; compare their xyz actions step by step."""
     envs = [suite.make_env(t) for t in pair]
     first, diverge = [], []
@@ -147,7 +148,7 @@ def to_markdown(tasks: list[TaskStats], pairs: list[PairStats]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--tasks", default=",".join(mp.DEFAULT_TASKS), help="comma-separated v3 task names")
+    parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS), help="comma-separated v3 task names")
     parser.add_argument("--episodes", type=int, default=100, help="seeded expert episodes per task")
     parser.add_argument("--seed", type=int, default=0, help="first seed")
     parser.add_argument("--pair-seeds", type=int, default=20, help="seeds for the pair comparison")
@@ -156,10 +157,10 @@ def main(argv: Sequence[str] | None = None) -> None:
     if args.episodes < 1:
         parser.error(f"--episodes={args.episodes} must be >= 1")
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    suite = mp.MetaWorldPairsSuite(args.tasks)
+    suite = MetaWorldPairsSuite(args.tasks)
     tasks = [measure_task(suite, t, args.episodes, args.seed) for t in tqdm(suite.task_names(), desc="tasks")]
     seeds = range(args.seed, args.seed + args.pair_seeds)
-    pairs = [measure_pair(suite, p, seeds) for p in tqdm(mp.pairs_in(suite.task_names()), desc="pairs")]
+    pairs = [measure_pair(suite, p, seeds) for p in tqdm(pairs_in(suite.task_names()), desc="pairs")]
     if args.json:
         import json
 

@@ -2,7 +2,7 @@
 
 ::
 
-    python -m lerobot_anchors.envs.fetch_measure --episodes=50 [--seed=0] [--tasks=push_left,lift_center]
+    python benchmarks/measure_fetch_goals.py --episodes=50 [--seed=0] [--tasks=push_left,lift_center]
 
 Runs full ``episode_length`` episodes with the seeds the dataset generator would use
 (:func:`lerobot_anchors.data.generate.episode_seed`) and prints a markdown table: success at any step
@@ -16,6 +16,7 @@ import argparse
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from lerobot_anchors.data.generate import episode_seed
 from lerobot_anchors.envs.fetch_goals import TASK_NAMES, FetchGoalsSuite
@@ -24,8 +25,9 @@ from lerobot_anchors.envs.fetch_goals import TASK_NAMES, FetchGoalsSuite
 def measure(tasks: list[str], episodes: int, seed: int = 0) -> list[dict]:
     suite = FetchGoalsSuite()
     rows = []
-    for task in tasks:
+    for task in tqdm(tasks, desc="tasks"):
         env = suite.make_env(task)
+        env.reset(seed=0)  # builds the simulator (deferred to first use) outside the timed loop
         ever, final, first, steps, t0 = 0, 0, [], 0, time.perf_counter()
         for ep in range(episodes):
             obs, _ = env.reset(seed=episode_seed(seed, task, ep))
