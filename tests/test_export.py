@@ -16,12 +16,14 @@ import torch
 
 from lerobot_anchors.data.export import (
     ANCHOR_FEATURES,
+    LOCAL_PROVENANCE_FILE,
     PROVENANCE_FILE,
     REASON_CODES,
     BufferExportError,
     context_from_delta_timestamps,
     export_buffer,
     load_buffer,
+    source_content_hash,
 )
 
 torch.set_num_threads(1)
@@ -210,24 +212,33 @@ def test_without_context_windows_equal_where_not_padded(source, tmp_path):
     assert extra_pad > 0
 
 
-def test_provenance_and_card(exported):
+def test_provenance_and_card(source, exported):
     ds, indices, *_ = exported
+    src_root = source.root
     root = Path(ds.root)
     prov = json.loads((root / PROVENANCE_FILE).read_text())
     assert prov["format"] == "lerobot-anchors/buffer"
     assert prov["plugin_version"]
-    assert prov["policy_checkpoint"] == {"path": "/runs/x/checkpoints/000100", "step": 100}
+    # A caller's absolute path is published as null and kept in the local-only file.
+    assert prov["policy_checkpoint"] == {"path": None, "step": 100}
+    local = json.loads((root / LOCAL_PROVENANCE_FILE).read_text())
+    assert local["moved_from_public"] == {"policy_checkpoint.path": "/runs/x/checkpoints/000100"}
+    assert local["sources"][0]["root"] == str(Path(src_root).resolve())
     assert prov["miner"] == {"k": 10}
     assert prov["context"]["before"] == 1 and prov["context"]["after"] == 14
     src = prov["sources"][0]
     assert src["repo_id"] == "local/src" and src["total_frames"] == 200 and src["codebase_version"] == "v3.0"
+    # Sources are named by repo id, revision and content hash, never by where they live.
+    assert "root" not in src and src["content_hash"] == source_content_hash(src_root)
+    assert src["content_hash"].startswith("sha256:")
     assert prov["counts"]["selected"] == len(indices)
     assert prov["counts"]["frames"] == len(ds)
     assert prov["reason_codes"]["-1"] == "context"
     card = (root / "README.md").read_text()
     for tag in ("lerobot-anchors", "memory-anchors", "LeRobot"):
         assert f"- {tag}" in card
-    assert "anchors_provenance.json" in card and "/runs/x/checkpoints/000100" in card
+    assert "anchors_provenance.json" in card and src["content_hash"] in card
+    assert "/runs/x" not in card and str(src_root) not in card and str(root) not in card
     # LeRobot's stats stay finite (missing scores are not NaN on disk).
     stats = json.loads((root / "meta" / "stats.json").read_text())
     assert np.all(np.isfinite(stats["anchors.score"]["mean"]))
@@ -412,8 +423,13 @@ def test_cli_export_from_run_dir_then_inspect(run_dir, tmp_path, capsys):
     np.testing.assert_array_equal(loaded.indices, manifest.indices)
     assert loaded.to_manifest().equals(manifest)
     prov = loaded.provenance
-    assert prov["policy_checkpoint"]["step"] == 100
-    assert prov["policy_checkpoint"]["path"].endswith("000100/pretrained_model")
+    # The checkpoint is published by name, step and weights hash; its path stays in the local file.
+    assert prov["policy_checkpoint"]["step"] == 100 and prov["policy_checkpoint"]["name"] == "000100"
+    assert "path" not in prov["policy_checkpoint"]
+    assert loaded.local["policy_checkpoint"] == str((run / "checkpoints/000100/pretrained_model").resolve())
+    assert loaded.local["run_dir"] == str(run.resolve())
+    assert "run_dir" not in prov and "manifest_path" not in prov
+    assert str(run) not in json.dumps(prov) and str(run) not in (root / "README.md").read_text()
     assert (prov["context"]["before"], prov["context"]["after"]) == (1, 14)  # from the policy's config
     assert prov["miner"] == {"k": 10, "anchor_share": 0.2}
     assert prov["task_dir"] == "01_push_the_block_right" and prov["sampler"] == "anchor" and prov["seed"] == 7
@@ -492,3 +508,77 @@ def test_cli_task_by_name(run_dir):
     run, _ = run_dir
     assert find_task_dir(run, "push the block right").name == "01_push_the_block_right"
     assert find_task_dir(run, "0").name == "00_push_the_block_left"
+
+
+# ---- atomic output: SIGTERM mid-export leaves nothing; a stale partial folder does not block ------------
+
+
+def test_sigterm_mid_export_leaves_nothing_and_the_rerun_works(source, tmp_path, monkeypatch):
+    import os
+    import signal
+
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_anchors.data.export import Terminated
+
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        pytest.skip("another SIGTERM handler is installed in this test process")
+    root = tmp_path / "exports" / "buf"
+    # A partial folder left by a SIGKILLed export (its pid is not alive): removed by the next export.
+    stale = root.parent / ".buf.partial-999999999"
+    (stale / "meta").mkdir(parents=True)
+    original = LeRobotDataset.save_episode
+    calls = []
+
+    def save_then_sigterm(self, *args, **kwargs):  # the real writer, then the signal, mid-export
+        out = original(self, *args, **kwargs)
+        calls.append(1)
+        if len(calls) == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(LeRobotDataset, "save_episode", save_then_sigterm)
+    with pytest.raises(Terminated):
+        export_buffer(source, SELECTION, reasons=["anchor"] * len(SELECTION), repo_id="me/t", root=root)
+    assert len(calls) == 1
+    assert sorted(p.name for p in root.parent.iterdir()) == [], "SIGTERM left a partial export behind"
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the default handler is back
+    monkeypatch.setattr(LeRobotDataset, "save_episode", original)
+
+    (stale / "meta").mkdir(parents=True)
+    ds = export_buffer(source, SELECTION, reasons=["anchor"] * len(SELECTION), repo_id="me/t", root=root)
+    assert sorted(p.name for p in root.parent.iterdir()) == ["buf"]
+    assert int(np.sum(_col(ds, "anchors.selected"))) == len(SELECTION)
+
+
+def test_split_local_moves_every_local_path(tmp_path, monkeypatch):
+    """Caller facts: paths go to the local-only side whatever their key, repo ids and URLs stay public."""
+    from lerobot_anchors.data.export import split_local
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "exports" / "old").mkdir(parents=True)
+    facts = {
+        "local": {"run_dir": "/home/alice/run"},
+        "policy_checkpoint": {"path": "/home/alice/run/checkpoints/last", "step": 5},
+        "datasets": ["local/a@/home/alice/data/a", "local/b"],
+        "buffer": {"source": "exports/old", "push_repo_prefix": "alice/buf"},
+        "home_rel": "~/data",
+        "note": "copied from /home/alice/data/a to the cluster",
+        "sampler": "source:/home/alice/exports/buf",
+        "url": "https://huggingface.co/datasets/alice/buf",
+        "repo": "alice/buf",
+        "odd": "a\0b",
+    }
+    public, local = split_local(facts)
+    assert public["policy_checkpoint"] == {"path": None, "step": 5}
+    assert public["datasets"] == ["local/a", "local/b"]
+    assert public["buffer"] == {"source": None, "push_repo_prefix": "alice/buf"}
+    assert public["home_rel"] is None
+    assert public["note"] == "copied from <local path> to the cluster"
+    assert public["sampler"] == "source:<local path>"
+    assert public["url"] == facts["url"] and public["repo"] == "alice/buf" and public["odd"] == "a\0b"
+    assert "alice/run" not in json.dumps(public) and "/home/alice" not in json.dumps(public)
+    assert local["run_dir"] == "/home/alice/run"
+    moved = local["moved_from_public"]
+    assert moved["policy_checkpoint.path"] == "/home/alice/run/checkpoints/last"
+    assert moved["datasets[0]"] == "local/a@/home/alice/data/a" and moved["buffer.source"] == "exports/old"

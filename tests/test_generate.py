@@ -45,6 +45,8 @@ def test_report_and_dataset_load(generated):
         assert t.frames == sum(min(s + HOLD, 50) for s in t.steps_to_success)
     on_disk = load_report(root)
     assert on_disk["vocabulary"] == TASKS and on_disk["suite_options"]["conditioning"] == "onehot"
+    assert on_disk["root"] == root.name  # the report is uploaded with the dataset: no local path in it
+    assert str(root.parent) not in (root / "meta" / REPORT_NAME).read_text()
     assert (root / "meta" / REPORT_NAME).exists()
 
     ds = LeRobotDataset(REPO, root=root, video_backend="pyav")  # the extra meta file does not bother it
@@ -152,11 +154,112 @@ def test_train_one_step_and_eval_in_lerobot(generated):
     info = eval_policy_all(
         envs, policy, env_pre, env_post, recording_pre, post, n_episodes=2, start_seed=100_000
     )
-    assert [(t["task_group"], t["task_id"]) for t in info["per_task"]] == [
-        ("fetch_goals", 0),
-        ("fetch_goals", 1),
-    ]
+    from lerobot_anchors import compat
+
+    # 0.6 groups the tasks under the suite; 0.7's make_env builds one suite per task
+    expected = (
+        [(t, 0) for t in TASKS] if compat.make_env_uses_sim_settings() else [("fetch_goals", i) for i in range(len(TASKS))]
+    )
+    assert [(t["task_group"], t["task_id"]) for t in info["per_task"]] == expected
     for t in info["per_task"]:
         assert len(t["metrics"]["successes"]) == 2
     assert info["overall"]["n_episodes"] == 4
     assert set(seen_tasks) == set(meta_ds.meta.tasks.index)  # the rollout read the dataset's task strings
+
+
+# ---- atomic output: interrupted generation leaves nothing; kill + rerun = uninterrupted ----------------
+
+GEN_ARGS = [
+    "--suite=fetch_goals",
+    "--tasks=[push_left,push_right]",
+    "--episodes_per_task=3",
+    f"--hold_steps={HOLD}",
+    "--seed=0",
+    f"--repo_id={REPO}",
+    "--progress=false",
+]
+
+
+def _dataset_digest(root: Path) -> dict[str, str]:
+    """sha256 of every file of a generated dataset except the timing-dependent report."""
+    import hashlib
+
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.name != REPORT_NAME
+    }
+
+
+def _report_without_timing(root: Path) -> dict:
+    report = load_report(root)
+    report.pop("wall_s")
+    report.pop("root")
+    return report
+
+
+def test_sigterm_mid_generation_leaves_nothing(tmp_path, monkeypatch):
+    import os
+    import signal
+
+    from lerobot.datasets import LeRobotDataset
+
+    from lerobot_anchors.data.export.atomic import Terminated
+
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        pytest.skip("another SIGTERM handler is installed in this test process")
+    original = LeRobotDataset.save_episode
+
+    def save_then_sigterm(self, *args, **kwargs):
+        out = original(self, *args, **kwargs)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(LeRobotDataset, "save_episode", save_then_sigterm)
+    with pytest.raises(Terminated):
+        generate_dataset(
+            FetchGoalsSuite(tasks=TASKS), TASKS, episodes_per_task=2, repo_id=REPO, root=tmp_path / "ds",
+            seed=0, hold_steps=HOLD, progress=False,
+        )  # fmt: skip
+    assert list(tmp_path.iterdir()) == []
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
+@pytest.mark.slow
+def test_killed_generation_rerun_equals_uninterrupted(generated, tmp_path):
+    """SIGKILL the CLI mid-generation (no cleanup possible), rerun the same command: the same dataset."""
+    import signal
+    import subprocess
+    import time
+
+    from conftest import cli_env, console_script
+
+    root = tmp_path / "fetch_goals"
+    proc = subprocess.Popen(
+        [str(console_script("lerobot-anchors-generate")), *GEN_ARGS, f"--root={root}"],
+        env=cli_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while not list(tmp_path.glob(".fetch_goals.partial-*/data/*/*.parquet")):
+            assert proc.poll() is None, (
+                f"generation ended before it could be killed: {proc.stderr.read()[-2000:]}"
+            )
+            assert time.monotonic() < deadline, "no episode was written within 240 s"
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not root.exists(), "a killed generator must not leave a dataset at --root"
+    assert len(list(tmp_path.glob(".fetch_goals.partial-*"))) == 1  # what SIGKILL leaves behind
+
+    assert generate_main([*GEN_ARGS, f"--root={root}"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fetch_goals"]  # the stale partial is gone
+    uninterrupted, _ = generated
+    assert _dataset_digest(root) == _dataset_digest(uninterrupted)
+    assert _report_without_timing(root) == _report_without_timing(uninterrupted)

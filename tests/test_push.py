@@ -33,7 +33,7 @@ os.environ.setdefault("MKL_NUM_THREADS", "1")
 import numpy as np
 import pytest
 
-from lerobot_anchors.data.export import export_buffer
+from lerobot_anchors.data.export import LOCAL_PROVENANCE_FILE, export_buffer, files_to_upload
 
 REPO = "me/anchors_push"
 SHA = "0123456789abcdef0123456789abcdef01234567"
@@ -312,13 +312,20 @@ def test_push_uploads_dataset_card_and_provenance_then_loads_back(tmp_path, expo
         for rel in folder:
             if rel != "README.md":
                 assert hub.files[rel] == (export_root / rel).read_bytes(), rel
+        assert set(folder) == set(files_to_upload(export_root))
         prov = json.loads(hub.files["meta/anchors_provenance.json"])
         assert prov["policy_checkpoint"]["step"] == 500 and prov["counts"]["selected"] == 5
         # LeRobot's card push: tags + the provenance rendered into the description.
         card = hub.files["README.md"].decode()
         for tag in ("LeRobot", "lerobot-anchors", "memory-anchors"):
             assert f"- {tag}" in card
-        assert "/ckpt/000500/pretrained_model" in card and '"by_reason"' in card
+        assert '"by_reason"' in card and "content_hash" in card
+        # The caller's absolute checkpoint path stayed on this machine, as did the local-only file.
+        assert (
+            "/ckpt/000500" not in card
+            and "/ckpt/000500" not in hub.files["meta/anchors_provenance.json"].decode()
+        )
+        assert "anchors_local.json" not in hub.files and (export_root / "anchors_local.json").is_file()
         # The branch is created before the upload, both commits go to it, and the codebase tag points at it.
         assert [b[0] for b in hub.branches] == [f"/api/datasets/{REPO}/branch/buffers"]
         assert all(c["path"].endswith("/commit/buffers") for c in hub.commits) and len(hub.commits) == 2
@@ -372,3 +379,137 @@ def test_push_flags_are_validated_before_any_request(tmp_path, export_root, caps
         assert main(["--action=push", f"--root={export_root}", "--repo_id=no_namespace"]) == 2
         assert "--repo_id" in capsys.readouterr().err
         assert hub.requests == []
+
+
+# ---- nothing private leaves the machine; a failed push is retried ------------------------------------
+
+
+@pytest.fixture(scope="module")
+def cli_export(tmp_path_factory):
+    """A buffer exported by the CLI from a run dir full of local paths (as a trainer leaves it)."""
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_anchors.cli.buffer import main
+    from lerobot_anchors.samplers.budget import Budget
+    from lerobot_anchors.samplers.manifest import BufferManifest
+
+    base = tmp_path_factory.mktemp("leak")
+    feats = {
+        "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
+        "action": {"dtype": "float32", "shape": (2,), "names": None},
+    }
+    rng = np.random.default_rng(3)
+    src_root = base / "datasets" / "src"
+    src = LeRobotDataset.create("local/leak_src", fps=10, features=feats, root=src_root, use_videos=False)
+    for _ep in range(2):
+        for _ in range(20):
+            src.add_frame(
+                {**{k: rng.normal(size=f["shape"]).astype(np.float32) for k, f in feats.items()}, "task": "t"}
+            )
+        src.save_episode()
+    src.finalize()
+    run = base / "outputs" / "run"
+    task = run / "continual/tasks/01_t"
+    BufferManifest(
+        indices=[2, 25], reasons=["anchor", "random"], scores=[0.4, np.nan], episode_ids=[0, 1],
+        task_ids=[0, 0], sampler="anchor", seed=1, task_index=1, budget=Budget(2, "frames"),
+    ).save(task / "buffer_manifest.json")  # fmt: skip
+    pretrained = run / "checkpoints/000020/pretrained_model"
+    DiffusionConfig(
+        horizon=8, n_action_steps=4, n_obs_steps=2, device="cpu", push_to_hub=False
+    ).save_pretrained(pretrained)
+    (pretrained / "model.safetensors").write_bytes(b"weights")
+    train_cfg = {
+        "output_dir": str(run),
+        "dataset": {"repo_id": "local/leak_src", "root": str(src_root)},
+        "continual": {
+            "sampler": "anchor",
+            "datasets": [f"local/leak_src@{src_root}"],
+            "buffer": {"budget": 2, "source": str(base / "old_buffer"), "push_repo_prefix": "me/buf"},
+            "miner": {"k": 4, "cache_dir": str(base / "cache")},
+            "note": f"data copied from {src_root} by hand",
+        },
+    }
+    (pretrained / "train_config.json").write_text(json.dumps(train_cfg))
+    (run / "checkpoints/last").symlink_to("000020")
+    root = base / "exports" / "buf"
+    cwd = os.getcwd()
+    os.chdir(base)  # a distinctive working directory, as a user's shell would have
+    try:
+        rc = main(["--action=export", f"--run_dir={run}", "--task=1", f"--repo_id={REPO}", f"--root={root}"])
+    finally:
+        os.chdir(cwd)
+    assert rc == 0
+    return root, base
+
+
+def _machine_markers(*extra: Path) -> list[str]:
+    import getpass
+    import tempfile
+
+    markers = {os.getcwd(), os.path.expanduser("~"), tempfile.gettempdir(), *(str(p) for p in extra)}
+    user = getpass.getuser()
+    markers |= {f"/{user}/", f"-of-{user}", f"\\{user}\\"}  # the user name inside any path
+    return sorted(m for m in markers if len(m) > 1)
+
+
+def test_pushed_files_carry_no_local_path_and_a_failed_push_is_retried(tmp_path, cli_export):
+    root, base = cli_export
+    # Locally the facts are kept: the local-only file knows every path.
+    local = json.loads((root / LOCAL_PROVENANCE_FILE).read_text())
+    assert local["run_dir"] == str((base / "outputs/run").resolve())
+    assert local["sources"][0]["root"] == str((base / "datasets/src").resolve())
+    with FakeHub(fail={"commit": 500}) as hub:
+        failed = _run_cli(tmp_path, hub, "--action=push", f"--root={root}", f"--repo_id={REPO}")
+        assert failed.returncode == 1 and "HTTP 500" in failed.stderr and "Traceback" not in failed.stderr
+        assert hub.created and not hub.files
+        hub.fail.clear()  # the hub recovers: the same command again succeeds (create/branch/tag are idempotent)
+        res = _run_cli(tmp_path, hub, "--action=push", f"--root={root}", f"--repo_id={REPO}")
+        assert res.returncode == 0, res.stderr[-3000:]
+        assert len(hub.created) == 2 and hub.tags == {"v3.0": "main"}
+        received = dict(hub.files)
+        assert LOCAL_PROVENANCE_FILE not in received
+        assert {"meta/anchors_provenance.json", "README.md", "data/chunk-000/file-000.parquet"} <= set(
+            received
+        )
+        markers = _machine_markers(base, root, tmp_path, Path(base).parent, tmp_path.parent)
+        for rel, data in received.items():
+            text = data.decode("utf-8", errors="replace")
+            for m in markers:
+                assert m not in text, f"{rel} contains the local path fragment {m!r}"
+        prov = json.loads(received["meta/anchors_provenance.json"])
+        src = prov["sources"][0]
+        assert src["repo_id"] == "local/leak_src" and src["content_hash"].startswith("sha256:")
+        assert prov["policy_checkpoint"]["name"] == "000020" and prov["policy_checkpoint"]["sha256"]
+        assert prov["continual"]["datasets"] == ["local/leak_src"]  # repo id kept, root dropped
+        assert prov["continual"]["buffer"]["source"] is None and prov["continual"]["buffer"]["budget"] == 2
+        assert prov["miner"] == {"k": 4, "cache_dir": None}
+        assert "<local path>" in prov["continual"]["note"]
+        # The hub token is in the environment of both pushes but in nothing they printed or uploaded.
+        for out in (
+            failed.stdout,
+            failed.stderr,
+            res.stdout,
+            res.stderr,
+            *(d.decode("latin-1") for d in received.values()),
+        ):
+            assert "hf_fake_token_for_tests" not in out
+    # Locally nothing changed, so the next push is byte-identical.
+    assert json.loads((root / LOCAL_PROVENANCE_FILE).read_text()) == local
+
+
+def test_push_refuses_an_export_that_names_a_local_path(tmp_path, export_root):
+    """The last guard: a (hand-edited or old) export that names this machine's paths is not pushed."""
+    import shutil
+
+    from lerobot_anchors.data.export import BufferPushError, push_buffer
+
+    copy = tmp_path / "old_export"
+    shutil.copytree(export_root, copy)
+    prov_path = copy / "meta" / "anchors_provenance.json"
+    prov = json.loads(prov_path.read_text())
+    prov["run_dir"] = str(tmp_path / "outputs" / "run")
+    prov_path.write_text(json.dumps(prov))
+    with pytest.raises(BufferPushError, match="anchors_provenance.json contains the local path"):
+        push_buffer(copy, REPO)

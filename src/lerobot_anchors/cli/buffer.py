@@ -11,42 +11,56 @@
 (``<run_dir>/continual/tasks/<NN>_<slug>/buffer_manifest.json``) or any ``--manifest=<path>``, opens the
 source dataset(s) (``--dataset.repo_id/--dataset.root``, ``--datasets=[repo@root,...]``, or what the run's
 ``train_config.json`` names) and writes the buffer with :func:`lerobot_anchors.data.export.export_buffer`.
-Every flag is checked before any dataset is opened; errors name the flag. Exit code 2: bad flags,
-1: the export / push itself failed.
+Every flag, the manifest and the run's config files are checked before any dataset is opened; errors
+name the flag or file. Exit codes (:mod:`lerobot_anchors.cli.errors`): 0 done, 2 bad flags or input files
+(nothing done), 1 the export / push / download failed; ``--debug`` shows the traceback.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import sys
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lerobot_anchors.cli.errors import (
+    CLIUsageError,
+    check_output_dir,
+    cli_main,
+    configure_logging,
+    dump,
+    parse_config,
+)
+
 logger = logging.getLogger("lerobot_anchors.cli.buffer")
 
+PROG = "lerobot-anchors-buffer"
 ACTIONS: tuple[str, ...] = ("export", "push", "inspect")
 MANIFEST_NAME = "buffer_manifest.json"
 
 
-class CLIError(ValueError):
-    """A flag is missing or wrong; the message names it."""
+class CLIError(CLIUsageError):
+    """A flag is missing or wrong; the message names it (exit 2)."""
 
 
 @dataclass
 class SourceDatasetArgs:
     """The source dataset the manifest's global indices refer to (``--dataset.*``)."""
 
+    # Repo id of the source dataset (the one the run trained on), e.g. local/fetch_goals.
     repo_id: str | None = None
+    # Local folder of the source dataset (holds meta/info.json); default: LeRobot's cache for repo_id.
     root: str | None = None
+    # Hub revision of the source dataset (default: LeRobot's codebase version tag).
     revision: str | None = None
 
 
 @dataclass
 class BufferCLIConfig:
-    # export | push | inspect
+    """Flags of ``lerobot-anchors-buffer`` (``--action=export|push|inspect``)."""
+
+    # What to do: export (manifest -> LeRobot dataset), push (to the hub) or inspect (print the provenance).
     action: str = ""
     # export: the continual run's output dir (holds continual/tasks/<NN>_<slug>/buffer_manifest.json).
     run_dir: str | None = None
@@ -60,7 +74,7 @@ class BufferCLIConfig:
     datasets: list[str] = field(default_factory=list)
     # export: repo id of the new dataset; push: target repo (default: the export's repo id).
     repo_id: str | None = None
-    # export: new folder to write the buffer dataset to; push: the exported folder.
+    # export: new folder to write the buffer dataset to (must not exist); push: the exported folder.
     root: str | None = None
     # export: frames kept before each selected frame (default: from the policy's delta timestamps).
     context_before: int | None = None
@@ -69,7 +83,7 @@ class BufferCLIConfig:
     # export: a pretrained_model folder (config.json) for the windows and the provenance (default: the
     # run's last checkpoint).
     policy_path: str | None = None
-    # push: create the repo private.
+    # push: create the repo private (default: the hub's default for the namespace).
     private: bool | None = None
     # push: push to this branch (created if missing) instead of main.
     branch: str | None = None
@@ -77,6 +91,8 @@ class BufferCLIConfig:
     source: str | None = None
     # inspect: hub revision to download (default: LeRobot's codebase version tag).
     revision: str | None = None
+    # Show the Python traceback of an error (also: LEROBOT_ANCHORS_DEBUG=1).
+    debug: bool = False
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -123,25 +139,58 @@ def _find_train_config(run_dir: Path) -> Path | None:
     return direct if direct.is_file() else None
 
 
-def _checkpoint_info(pretrained_dir: Path) -> dict[str, Any]:
-    """``{"path", "step"}`` of a LeRobot checkpoint's ``pretrained_model`` folder."""
-    step = None
-    step_file = pretrained_dir.parent / "training_state" / "training_step.json"
-    if step_file.is_file():
-        try:
-            step = int(json.loads(step_file.read_text()).get("step"))
-        except (ValueError, TypeError):
-            step = None
-    if step is None and pretrained_dir.parent.name.isdigit():
-        step = int(pretrained_dir.parent.name)
-    return {"path": str(pretrained_dir.resolve()), "step": step}
-
-
-def _parse_dataset_entry(entry: str) -> tuple[str, str | None]:
+def _parse_dataset_entry(entry: str, flag: str = "--datasets") -> tuple[str, str | None]:
     repo_id, _, root = entry.partition("@")
     if not repo_id:
-        raise CLIError(f"--datasets entry {entry!r} is empty; use 'repo_id' or 'repo_id@root'.")
+        raise CLIError(f"{flag} entry {entry!r} is empty; use 'repo_id' or 'repo_id@root'.")
+    if repo_id.count("/") != 1 or not all(repo_id.split("/")):
+        raise CLIError(
+            f"{flag} entry {entry!r}: the repo id must look like '<user>/<name>', e.g. local/fetch_goals."
+        )
     return repo_id, (root or None)
+
+
+def _read_json_file(path: Path, flag: str) -> dict[str, Any]:
+    """A JSON file the CLI depends on, or a :class:`CLIError` naming the file and what to do."""
+    try:
+        data = json.loads(path.read_text())
+    except OSError as exc:
+        raise CLIError(f"{flag}: cannot read {path}: {exc.strerror or exc}.") from exc
+    except ValueError as exc:
+        raise CLIError(
+            f"{flag}: {path} is not valid JSON ({exc}); restore it or pass the value by flag."
+        ) from exc
+    if not isinstance(data, dict):
+        raise CLIError(f"{flag}: {path} holds a JSON {type(data).__name__}, not an object.")
+    return data
+
+
+def _check_source_root(flag: str, root: str | None) -> None:
+    if root is not None and not (Path(root) / "meta" / "info.json").is_file():
+        raise CLIError(
+            f"{flag}: {root} is not a LeRobot dataset folder (no meta/info.json); pass the folder the run "
+            "trained on (or leave the root out to use LeRobot's cache / the hub)."
+        )
+
+
+def _source_entries(
+    cfg: BufferCLIConfig, train_cfg: dict[str, Any] | None
+) -> list[tuple[str, str | None, str | None]]:
+    """``(repo_id, root, revision)`` of every source dataset, from the flags or the run's train config."""
+    if cfg.dataset.repo_id:
+        return [(cfg.dataset.repo_id, cfg.dataset.root, cfg.dataset.revision)]
+    if cfg.datasets:
+        return [(*_parse_dataset_entry(e), None) for e in cfg.datasets]
+    if train_cfg is not None:
+        cont = train_cfg.get("continual") or {}
+        if cont.get("datasets"):
+            return [
+                (*_parse_dataset_entry(e, "train_config continual.datasets"), None) for e in cont["datasets"]
+            ]
+        ds_cfg = train_cfg.get("dataset") or {}
+        if ds_cfg.get("repo_id"):
+            return [(ds_cfg.get("repo_id"), ds_cfg.get("root"), ds_cfg.get("revision"))]
+    return []
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -150,68 +199,108 @@ def _parse_dataset_entry(entry: str) -> tuple[str, str | None]:
 
 
 def _check_repo_id(flag: str, value: str | None) -> str:
+    from lerobot_anchors.data.export.common import BufferExportError, check_repo_id
+
     if not value:
         raise CLIError(f"--{flag} is required, e.g. --{flag}=<user_or_org>/anchor_buffer.")
-    if value.count("/") != 1 or not all(value.split("/")):
-        raise CLIError(f"--{flag}={value!r} must look like '<user_or_org>/<name>'.")
-    return value
+    try:
+        return check_repo_id(f"--{flag}", value)
+    except BufferExportError as exc:
+        raise CLIError(str(exc)) from exc
+
+
+def _manifest_path(cfg: BufferCLIConfig) -> Path:
+    if cfg.manifest:
+        return Path(cfg.manifest)
+    return find_task_dir(Path(cfg.run_dir), str(cfg.task)) / MANIFEST_NAME
 
 
 def validate(cfg: BufferCLIConfig) -> None:
-    """Check every flag the action needs, before any work; raises :class:`CLIError` naming the flag."""
+    """Check every flag and input file the action needs, before any work; raises :class:`CLIError`."""
     if cfg.action not in ACTIONS:
         raise CLIError(f"--action={cfg.action!r} is not one of {'|'.join(ACTIONS)}; e.g. --action=export.")
     if cfg.action == "export":
-        _check_repo_id("repo_id", cfg.repo_id)
-        if not cfg.root:
-            raise CLIError("--root is required: the new folder the buffer dataset is written to.")
-        if Path(cfg.root).exists():
-            raise CLIError(f"--root={cfg.root} already exists; LeRobot writes a dataset into a new folder.")
-        if cfg.manifest:
-            if not Path(cfg.manifest).is_file():
-                raise CLIError(f"--manifest={cfg.manifest} is not a file.")
-        else:
-            if not cfg.run_dir or cfg.task is None:
-                raise CLIError(
-                    "export needs --run_dir=<continual output dir> and --task=<index or name>, or --manifest."
-                )
-            if not Path(cfg.run_dir).is_dir():
-                raise CLIError(f"--run_dir={cfg.run_dir} is not a folder.")
-            manifest = find_task_dir(Path(cfg.run_dir), str(cfg.task)) / MANIFEST_NAME
-            if not manifest.is_file():
-                raise CLIError(
-                    f"--task={cfg.task!r}: {manifest} does not exist (no buffer was built at this boundary?)."
-                )
-        if cfg.dataset.repo_id and cfg.datasets:
-            raise CLIError("pass either --dataset.repo_id (one source) or --datasets (several), not both.")
-        if cfg.dataset.root and not cfg.dataset.repo_id:
-            raise CLIError("--dataset.root needs --dataset.repo_id too.")
-        for entry in cfg.datasets:
-            _parse_dataset_entry(entry)
-        if not cfg.dataset.repo_id and not cfg.datasets:
-            if not cfg.run_dir or _find_train_config(Path(cfg.run_dir)) is None:
-                raise CLIError(
-                    "no source dataset: pass --dataset.repo_id (and --dataset.root) or --datasets; "
-                    "it could not be read from the run's train_config.json."
-                )
-        for name in ("context_before", "context_after"):
-            value = getattr(cfg, name)
-            if value is not None and value < 0:
-                raise CLIError(f"--{name}={value} must be >= 0.")
-        if (cfg.context_before is None) != (cfg.context_after is None):
-            raise CLIError("pass both --context_before and --context_after, or neither (policy default).")
-        if cfg.policy_path and not (Path(cfg.policy_path) / "config.json").is_file():
-            raise CLIError(f"--policy_path={cfg.policy_path} has no config.json (a pretrained_model folder).")
+        _validate_export(cfg)
     elif cfg.action == "push":
         if not cfg.root:
             raise CLIError("--root is required: the exported buffer folder to push.")
+        from lerobot_anchors.data.export import PROVENANCE_FILE
+
         if not (Path(cfg.root) / "meta" / "info.json").is_file():
             raise CLIError(f"--root={cfg.root} is not an exported dataset (no meta/info.json).")
+        if not (Path(cfg.root) / PROVENANCE_FILE).is_file():
+            raise CLIError(
+                f"--root={cfg.root} is a LeRobot dataset but not an exported buffer (no {PROVENANCE_FILE}); "
+                "export one with --action=export."
+            )
+        _read_json_file(Path(cfg.root) / PROVENANCE_FILE, "--root")
         if cfg.repo_id:
             _check_repo_id("repo_id", cfg.repo_id)
     elif cfg.action == "inspect":
         if not cfg.source:
             raise CLIError("--source is required: an exported buffer folder or a hub repo id.")
+        src = Path(cfg.source)
+        looks_like_repo = (
+            cfg.source.count("/") == 1 and not src.is_absolute() and not cfg.source.startswith(".")
+        )
+        if not (src / "meta" / "info.json").is_file() and (src.exists() or not looks_like_repo):
+            raise CLIError(
+                f"--source={cfg.source} is neither an exported buffer folder (no meta/info.json there) nor a "
+                "hub repo id '<user>/<name>'."
+            )
+
+
+def _validate_export(cfg: BufferCLIConfig) -> None:
+    _check_repo_id("repo_id", cfg.repo_id)
+    if not cfg.root:
+        raise CLIError("--root is required: the new folder the buffer dataset is written to.")
+    if Path(cfg.root).exists():
+        raise CLIError(f"--root={cfg.root} already exists; LeRobot writes a dataset into a new folder.")
+    check_output_dir("--root", cfg.root)
+    if cfg.manifest:
+        if not Path(cfg.manifest).is_file():
+            raise CLIError(f"--manifest={cfg.manifest} is not a file.")
+    else:
+        if not cfg.run_dir or cfg.task is None:
+            raise CLIError(
+                "export needs --run_dir=<continual output dir> and --task=<index or name>, or --manifest."
+            )
+        if not Path(cfg.run_dir).is_dir():
+            raise CLIError(f"--run_dir={cfg.run_dir} is not a folder.")
+        manifest = _manifest_path(cfg)
+        if not manifest.is_file():
+            raise CLIError(
+                f"--task={cfg.task!r}: {manifest} does not exist (no buffer was built at this boundary?)."
+            )
+    _load_manifest(_manifest_path(cfg), "--manifest" if cfg.manifest else "--task")  # corrupt: named
+    if cfg.dataset.repo_id and cfg.datasets:
+        raise CLIError("pass either --dataset.repo_id (one source) or --datasets (several), not both.")
+    if cfg.dataset.root and not cfg.dataset.repo_id:
+        raise CLIError("--dataset.root needs --dataset.repo_id too.")
+    if cfg.dataset.repo_id:
+        _parse_dataset_entry(cfg.dataset.repo_id, "--dataset.repo_id")
+        _check_source_root("--dataset.root", cfg.dataset.root)
+    for entry in cfg.datasets:
+        _check_source_root(f"--datasets entry {entry!r}", _parse_dataset_entry(entry)[1])
+    train_cfg_path = _find_train_config(Path(cfg.run_dir)) if cfg.run_dir else None
+    train_cfg = _read_json_file(train_cfg_path, "--run_dir") if train_cfg_path else None
+    if not cfg.dataset.repo_id and not cfg.datasets:
+        entries = _source_entries(cfg, train_cfg)
+        if not entries:
+            raise CLIError(
+                "no source dataset: pass --dataset.repo_id (and --dataset.root) or --datasets; "
+                "it could not be read from the run's train_config.json."
+            )
+        for repo_id, root, _ in entries:
+            _check_source_root(f"{train_cfg_path} (dataset {repo_id!r}; override with --dataset.root)", root)
+    for name in ("context_before", "context_after"):
+        value = getattr(cfg, name)
+        if value is not None and value < 0:
+            raise CLIError(f"--{name}={value} must be >= 0.")
+    if (cfg.context_before is None) != (cfg.context_after is None):
+        raise CLIError("pass both --context_before and --context_after, or neither (policy default).")
+    if cfg.policy_path and not (Path(cfg.policy_path) / "config.json").is_file():
+        raise CLIError(f"--policy_path={cfg.policy_path} has no config.json (a pretrained_model folder).")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -219,23 +308,9 @@ def validate(cfg: BufferCLIConfig) -> None:
 # ---------------------------------------------------------------------------------------------------
 
 
-def _open_sources(cfg: BufferCLIConfig, train_cfg: dict[str, Any] | None) -> list:
+def _open_sources(entries: list[tuple[str, str | None, str | None]]) -> list:
     from lerobot.datasets import LeRobotDataset
 
-    entries: list[tuple[str, str | None, str | None]] = []
-    if cfg.dataset.repo_id:
-        entries = [(cfg.dataset.repo_id, cfg.dataset.root, cfg.dataset.revision)]
-    elif cfg.datasets:
-        entries = [(*_parse_dataset_entry(e), None) for e in cfg.datasets]
-    elif train_cfg is not None:
-        cont = train_cfg.get("continual") or {}
-        if cont.get("datasets"):
-            entries = [(*_parse_dataset_entry(e), None) for e in cont["datasets"]]
-        else:
-            ds_cfg = train_cfg.get("dataset") or {}
-            entries = [(ds_cfg.get("repo_id"), ds_cfg.get("root"), ds_cfg.get("revision"))]
-    if not entries or not all(e[0] for e in entries):
-        raise CLIError("no source dataset: pass --dataset.repo_id (and --dataset.root) or --datasets.")
     return [LeRobotDataset(r, root=root, revision=rev, video_backend="pyav") for r, root, rev in entries]
 
 
@@ -248,19 +323,18 @@ def _policy_delta_timestamps(policy_dir: Path, ds_meta) -> dict[str, list[float]
 
 
 def run_export(cfg: BufferCLIConfig) -> Path:
-    from lerobot_anchors.data.export import export_buffer
+    """Export the manifest named by the flags; returns the export root."""
+    from lerobot_anchors.data.export import export_buffer, make_provenance
 
     run_dir = Path(cfg.run_dir) if cfg.run_dir else None
-    if cfg.manifest:
-        manifest_path, task_dir = Path(cfg.manifest), None
-    else:
-        task_dir = find_task_dir(run_dir, str(cfg.task))
-        manifest_path = task_dir / MANIFEST_NAME
+    task_dir = None if cfg.manifest else find_task_dir(run_dir, str(cfg.task))
+    manifest_path = _manifest_path(cfg)
     manifest = _load_manifest(manifest_path)
 
     train_cfg_path = _find_train_config(run_dir) if run_dir else None
-    train_cfg = json.loads(train_cfg_path.read_text()) if train_cfg_path else None
-    sources = _open_sources(cfg, train_cfg)
+    train_cfg = _read_json_file(train_cfg_path, "--run_dir") if train_cfg_path else None
+    entries = _source_entries(cfg, train_cfg)
+    sources = _open_sources(entries)
 
     policy_dir = (
         Path(cfg.policy_path) if cfg.policy_path else (train_cfg_path.parent if train_cfg_path else None)
@@ -279,16 +353,23 @@ def run_export(cfg: BufferCLIConfig) -> Path:
                 "No policy config found (--policy_path / the run's checkpoints): exporting without "
                 "context frames; pass --context_before/--context_after for the policy's windows."
             )
-    provenance: dict[str, Any] = {
-        "policy_checkpoint": _checkpoint_info(policy_dir) if policy_dir is not None else None,
-        "run_dir": str(run_dir.resolve()) if run_dir else None,
-        "task_dir": task_dir.name if task_dir else None,
-        "manifest_path": str(manifest_path.resolve()),
-    }
-    if train_cfg is not None:
-        cont = train_cfg.get("continual") or {}
-        provenance["miner"] = cont.get("miner")
-        provenance["continual"] = {k: v for k, v in cont.items() if k not in ("miner",)}
+    cont = (train_cfg or {}).get("continual") or {}
+    provenance = make_provenance(
+        [(ds.repo_id, ds.root, getattr(ds, "revision", None)) for ds in sources],
+        task_index=manifest.task_index,
+        task=task_dir.name.split("_", 1)[-1] if task_dir else None,
+        sampler=manifest.sampler,
+        seed=manifest.seed,
+        budget=manifest.budget.to_dict(),
+        miner=cont.get("miner"),
+        checkpoint=policy_dir,
+        local={
+            "run_dir": str(run_dir.resolve()) if run_dir else None,
+            "manifest_path": str(manifest_path.resolve()),
+        },
+        task_dir=task_dir.name if task_dir else None,
+        continual={k: v for k, v in cont.items() if k != "miner"} if train_cfg is not None else None,
+    )
     export_buffer(
         sources,
         manifest=manifest,
@@ -302,16 +383,19 @@ def run_export(cfg: BufferCLIConfig) -> Path:
     return Path(cfg.root)
 
 
-def _load_manifest(path: Path) -> Any:
-    """The trainer's :class:`BufferManifest` (or its JSON as a dict when the class is unavailable)."""
-    try:
-        from lerobot_anchors.samplers import BufferManifest
-    except ImportError:  # pragma: no cover - samplers is part of the package
-        return json.loads(path.read_text())
+def _load_manifest(path: Path, flag: str = "--manifest"):
+    """The trainer's :class:`~lerobot_anchors.samplers.manifest.BufferManifest` saved at ``path``."""
+    from lerobot_anchors.samplers.manifest import BufferManifest
+
     try:
         return BufferManifest.load(path)
-    except (KeyError, ValueError) as exc:
-        raise CLIError(f"--manifest {path} is not a valid buffer manifest: {exc}") from exc
+    except (KeyError, ValueError, TypeError) as exc:
+        raise CLIError(
+            f"{flag}: {path} is not a valid buffer manifest ({type(exc).__name__}: {exc}); restore it from the "
+            "run or rebuild it by resuming the run."
+        ) from exc
+    except OSError as exc:
+        raise CLIError(f"{flag}: cannot read {path}: {exc.strerror or exc}.") from exc
 
 
 def _summary(loaded) -> dict[str, Any]:
@@ -319,6 +403,7 @@ def _summary(loaded) -> dict[str, Any]:
 
     prov = loaded.provenance
     reasons, counts = np.unique(loaded.reasons, return_counts=True)
+    local_roots = {s.get("position"): s.get("root") for s in loaded.local.get("sources", [])}
     return {
         "root": str(loaded.root),
         "repo_id": loaded.repo_id,
@@ -326,7 +411,11 @@ def _summary(loaded) -> dict[str, Any]:
         "by_reason": {str(r): int(c) for r, c in zip(reasons, counts)},
         "with_score": int(np.isfinite(loaded.scores).sum()),
         "sources": [
-            {k: s.get(k) for k in ("repo_id", "root", "total_frames", "codebase_version", "offset")}
+            {
+                **{k: s.get(k) for k in ("repo_id", "revision", "content_hash", "total_frames", "offset")},
+                "codebase_version": s.get("codebase_version"),
+                "local_root": local_roots.get(s.get("position")),
+            }
             for s in prov.get("sources", [])
         ],
         "counts": prov.get("counts"),
@@ -342,38 +431,26 @@ def _summary(loaded) -> dict[str, Any]:
     }
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    import draccus
+@cli_main(PROG)
+def main(argv: list[str]) -> int:
+    """Parse, validate (exit 2 on a bad flag), run the action (exit 1 when it fails)."""
+    configure_logging()
+    cfg = parse_config(BufferCLIConfig, argv, prog=PROG)
+    validate(cfg)
 
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    args = list(sys.argv[1:] if argv is None else argv)
-    cfg = draccus.parse(config_class=BufferCLIConfig, args=args)
-    try:
-        validate(cfg)
-    except CLIError as exc:
-        print(f"lerobot-anchors-buffer: error: {exc}", file=sys.stderr)
-        return 2
+    from lerobot_anchors.data.export import load_buffer, push_buffer
 
-    from lerobot_anchors.data.export import BufferExportError, BufferPushError, load_buffer, push_buffer
-
-    try:
-        if cfg.action == "export":
-            root = run_export(cfg)
-            print(json.dumps(_summary(load_buffer(str(root))), indent=2))
-        elif cfg.action == "push":
-            url = push_buffer(cfg.root, cfg.repo_id, private=cfg.private, branch=cfg.branch)
-            print(f"pushed {cfg.root} -> {url}")
-        else:
-            loaded = load_buffer(cfg.source, root=cfg.root, revision=cfg.revision)
-            print(json.dumps(_summary(loaded), indent=2))
-    except CLIError as exc:
-        print(f"lerobot-anchors-buffer: error: {exc}", file=sys.stderr)
-        return 2
-    except (BufferExportError, BufferPushError, FileNotFoundError, ValueError) as exc:
-        print(f"lerobot-anchors-buffer: {cfg.action} failed: {exc}", file=sys.stderr)
-        return 1
+    if cfg.action == "export":
+        root = run_export(cfg)
+        print(dump(_summary(load_buffer(str(root)))))
+    elif cfg.action == "push":
+        url = push_buffer(cfg.root, cfg.repo_id, private=cfg.private, branch=cfg.branch)
+        print(f"pushed {cfg.root} -> {url}")
+    else:
+        loaded = load_buffer(cfg.source, root=cfg.root, revision=cfg.revision)
+        print(dump(_summary(loaded)))
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

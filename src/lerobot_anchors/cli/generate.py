@@ -8,50 +8,82 @@
 
 ``--vocabulary`` is the conditioning vocabulary (one-hot positions), default = ``--tasks``. Evaluate with
 ``--env.task`` set to the same list (comma-separated) so the conditioning vectors agree. Every flag is
-checked before any simulator or dataset work; unknown suites/tasks are listed. Exit code 2: bad flags;
-1: some task got fewer successful demos than asked (the dataset is still written).
+checked before any simulator or dataset work (unknown suites/tasks are listed, the output folder must be
+new and writable). Exit codes (:mod:`lerobot_anchors.cli.errors`): 0 done; 2 bad flags (nothing written);
+1 generation failed, or some task got fewer successful demos than asked (that dataset is still written,
+and its report says so). The dataset folder appears only when complete (written to a hidden
+``.<name>.partial-<pid>`` sibling, renamed at the end); ``--debug`` shows the traceback of an error.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import sys
-from collections.abc import Sequence
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from lerobot_anchors.cli.errors import (
+    CLIRuntimeError,
+    CLIUsageError,
+    check_output_dir,
+    cli_main,
+    configure_logging,
+    parse_config,
+)
+from lerobot_anchors.data.generate import GenerationError
+from lerobot_anchors.envs.extras import MissingExtraError
+
 logger = logging.getLogger("lerobot_anchors.cli.generate")
 
+PROG = "lerobot-anchors-generate"
 
-class GenerateCLIError(ValueError):
-    """A flag is wrong; the message names it and the allowed values."""
+
+class GenerateCLIError(CLIUsageError):
+    """A flag is wrong; the message names it and the allowed values (exit 2)."""
 
 
 @dataclass
 class GenerateConfig:
+    """Flags of ``lerobot-anchors-generate``."""
+
     # Registered suite name (``envs/common.py: SUITES``): fetch_goals, metaworld_pairs.
     suite: str = "fetch_goals"
     # Short task names to generate, in dataset order; empty = every task of the suite.
     tasks: list[str] = field(default_factory=list)
     # Conditioning vocabulary (one-hot positions); empty = ``tasks``. Must contain every generated task.
     vocabulary: list[str] = field(default_factory=list)
-    # onehot | language
+    # How the task is given to the policy: onehot | language.
     conditioning: str = "onehot"
+    # Successful expert demos to keep per task (>= 1).
     episodes_per_task: int = 50
+    # Repo id of the new dataset, '<user>/<name>' (also its default folder under $HF_LEROBOT_HOME).
     repo_id: str = "local/fetch_goals"
     # Dataset folder (must not exist); default $HF_LEROBOT_HOME/<repo_id>.
     root: str | None = None
+    # Base seed of the episode seeds (same seed, tasks and options: the same dataset).
     seed: int = 0
     # Frames kept after the first success (None/-1: the whole episode).
     hold_steps: int | None = 10
+    # Attempts per task are at most ceil(max_attempts_factor * episodes_per_task) (>= 1).
     max_attempts_factor: float = 3.0
     # Steps per episode; None = the suite's default.
     episode_length: int | None = None
     # Extra suite keyword arguments as a JSON/YAML object, e.g. '{"block_range": 0.03}'.
     suite_options: dict[str, Any] = field(default_factory=dict)
+    # Show a progress bar over the generated episodes.
     progress: bool = True
+    # Show the Python traceback of an error (also: LEROBOT_ANCHORS_DEBUG=1).
+    debug: bool = False
+
+    def output_root(self) -> Path:
+        """``--root``, or LeRobot's default ``$HF_LEROBOT_HOME/<repo_id>``."""
+        if self.root is not None:
+            return Path(self.root)
+        from lerobot.utils.constants import HF_LEROBOT_HOME
+
+        return Path(HF_LEROBOT_HOME) / self.repo_id
 
     def validate(self) -> dict[str, Any]:
         """Check every flag and return the suite's keyword arguments (no simulator is started)."""
@@ -69,13 +101,15 @@ class GenerateConfig:
             )
         if self.episodes_per_task < 1:
             raise GenerateCLIError(f"--episodes_per_task={self.episodes_per_task} must be >= 1.")
-        if not self.max_attempts_factor >= 1:
-            raise GenerateCLIError(f"--max_attempts_factor={self.max_attempts_factor} must be >= 1.")
+        if not (math.isfinite(self.max_attempts_factor) and self.max_attempts_factor >= 1):
+            raise GenerateCLIError(
+                f"--max_attempts_factor={self.max_attempts_factor} must be a finite number >= 1 (attempts per demo)."
+            )
         if self.hold_steps is not None and self.hold_steps < -1:
             raise GenerateCLIError(f"--hold_steps={self.hold_steps} must be >= 0 (or -1 for whole episodes).")
         if self.episode_length is not None and self.episode_length < 1:
             raise GenerateCLIError(f"--episode_length={self.episode_length} must be >= 1.")
-        if not self.repo_id or "/" not in self.repo_id:
+        if not self.repo_id or self.repo_id.count("/") != 1 or not all(self.repo_id.split("/")):
             raise GenerateCLIError(
                 f"--repo_id={self.repo_id!r} must look like '<user>/<name>', e.g. local/fetch_goals."
             )
@@ -113,6 +147,7 @@ class GenerateConfig:
             raise GenerateCLIError(
                 f"--root={self.root!r} already exists; LeRobot creates it: pick a new folder."
             )
+        check_output_dir("--root", self.output_root())
 
         kwargs: dict[str, Any] = {**options, "tasks": vocab, "conditioning": self.conditioning}
         if self.episode_length is not None:
@@ -128,24 +163,16 @@ class GenerateConfig:
 
 
 def run(cfg: GenerateConfig) -> int:
-    """Validate, generate, print the summary; the process exit code."""
+    """Validate (raises :class:`GenerateCLIError`), generate, print the summary; the process exit code."""
     from lerobot_anchors.data.generate import generate_dataset
     from lerobot_anchors.envs.common import make_suite
 
-    try:
-        kwargs = cfg.validate()
-    except GenerateCLIError as e:
-        print(f"lerobot-anchors-generate: error: {e}", file=sys.stderr)
-        return 2
-    if cfg.root is None:
-        from lerobot.utils.constants import HF_LEROBOT_HOME
-
-        root = Path(HF_LEROBOT_HOME) / cfg.repo_id
-        if root.exists():
-            print(f"lerobot-anchors-generate: error: {root} already exists; pass --root.", file=sys.stderr)
-            return 2
-    else:
-        root = Path(cfg.root)
+    kwargs = cfg.validate()
+    root = cfg.output_root()
+    if cfg.root is None and root.exists():
+        raise GenerateCLIError(
+            f"{root} (the default for --repo_id={cfg.repo_id}) already exists; pass --root."
+        )
     suite = make_suite(cfg.suite, **kwargs)
     hold = None if cfg.hold_steps is None or cfg.hold_steps < 0 else cfg.hold_steps
     report = generate_dataset(
@@ -166,19 +193,26 @@ def run(cfg: GenerateConfig) -> int:
         f"evaluate with: --env.type={cfg.suite} --env.task={','.join(suite.task_names())} "
         f"--env.conditioning={cfg.conditioning}{extra}"
     )
-    return 0 if report.complete else 1
+    if not report.complete:
+        short = [
+            f"{t.task} {t.successes}/{cfg.episodes_per_task}"
+            for t in report.tasks
+            if t.successes < cfg.episodes_per_task
+        ]
+        raise CLIRuntimeError(
+            f"only {', '.join(short)} successful demos within --max_attempts_factor={cfg.max_attempts_factor}; "
+            f"the dataset at {root} has what was generated. Raise --max_attempts_factor (or lower "
+            "--episodes_per_task) and generate into a new --root."
+        )
+    return 0
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    import draccus
-
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    cfg = draccus.parse(GenerateConfig, args=list(sys.argv[1:] if argv is None else argv))
-    code = run(cfg)
-    if argv is None:
-        sys.exit(code)
-    return code
+@cli_main(PROG, usage_errors=(GenerationError, MissingExtraError))
+def main(argv: list[str]) -> int:
+    """``lerobot-anchors-generate``: parse, validate (exit 2), generate (exit 1 when it fails)."""
+    configure_logging()
+    return run(parse_config(GenerateConfig, argv, prog=PROG))
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -12,6 +12,14 @@ the last kept frame (a demo that knocks the block off again is dropped).
 
 A JSON report (attempts, successes, seeds, steps to success, timing, suite options) is written to
 ``<root>/meta/generation_report.json``; LeRobot ignores extra files in ``meta/``.
+
+Atomic: the dataset is written to ``<parent>/.<name>.partial-<pid>`` and renamed to ``root`` at the end
+(:func:`lerobot_anchors.data.export.atomic.atomic_output_dir`), so ``root`` exists only when complete. An
+error, Ctrl-C or SIGTERM removes the partial folder; after a SIGKILL the next run removes it. Since every
+episode is seeded, a rerun after a kill writes the same dataset as an uninterrupted run.
+
+This module depends on the suite protocol (``envs/base.py``) only, never on a suite's measurement
+scripts, so nothing under ``envs/`` or ``benchmarks/`` has to be imported to generate.
 """
 
 from __future__ import annotations
@@ -28,7 +36,9 @@ from typing import Any
 
 import numpy as np
 
+from lerobot_anchors.data.export.atomic import atomic_output_dir
 from lerobot_anchors.envs.base import ScriptedSuite
+from lerobot_anchors.utils import atomic_write_json
 
 logger = logging.getLogger(__name__)
 
@@ -93,11 +103,12 @@ class GenerationReport:
             td["mean_steps_to_success"] = float(np.mean(t.steps_to_success)) if t.steps_to_success else None
         d["total_episodes"] = self.total_episodes
         d["total_frames"] = self.total_frames
+        # The report travels with the dataset (LeRobot's push_to_hub uploads meta/): no local path in it.
+        d["root"] = Path(self.root).name
         return d
 
     def save(self, path: Path) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(self.to_dict(), indent=2))
+        atomic_write_json(path, self.to_dict())  # NaN success rates as null: strict JSON
 
     def summary(self) -> str:
         lines = [
@@ -123,14 +134,15 @@ def episode_seed(seed: int, task: str, attempt: int) -> int:
 def _suite_options(suite: ScriptedSuite) -> dict[str, Any]:
     if dataclasses.is_dataclass(suite):
         return {f.name: getattr(suite, f.name) for f in dataclasses.fields(suite)}
-    return {k: v for k, v in vars(suite).items() if not k.startswith("_") and _jsonable(v)}
+    return {k: v for k, v in vars(suite).items() if not k.startswith("_") and _is_json_serializable(v)}
 
 
-def _jsonable(v: Any) -> bool:
+def _is_json_serializable(v: Any) -> bool:
+    """Whether ``json.dumps`` accepts ``v`` as it is (suite attributes that are not go unrecorded)."""
     try:
         json.dumps(v)
         return True
-    except TypeError:
+    except (TypeError, ValueError):
         return False
 
 
@@ -189,10 +201,10 @@ def generate_dataset(
 
     A task that has not reached ``episodes_per_task`` successes after
     ``ceil(max_attempts_factor * episodes_per_task)`` attempts keeps what it has; the report is then
-    marked ``complete=False`` (and a warning is logged). ``root`` must not exist yet.
+    marked ``complete=False`` (and a warning is logged). ``root`` must not exist yet; it appears only
+    once the dataset and its report are complete (see the module docstring).
     """
     from lerobot.datasets import LeRobotDataset
-    from tqdm import tqdm
 
     tasks = list(tasks)
     vocab = suite.task_names()
@@ -221,14 +233,6 @@ def generate_dataset(
     features[SUCCESS_KEY] = {"dtype": "bool", "shape": (1,), "names": None}
     max_attempts = int(np.ceil(max_attempts_factor * episodes_per_task))
     t0 = time.perf_counter()
-    ds = LeRobotDataset.create(
-        repo_id,
-        fps=suite.fps,
-        features=features,
-        root=root,
-        robot_type=getattr(suite, "robot_type", suite.name),
-        use_videos=False,
-    )
     report = GenerationReport(
         suite=suite.name,
         repo_id=repo_id,
@@ -242,7 +246,43 @@ def generate_dataset(
         suite_options=_suite_options(suite),
         tasks=[TaskReport(t, suite.task_description(t)) for t in tasks],
     )
-    bar = tqdm(total=episodes_per_task * len(tasks), desc=f"generate {suite.name}", disable=not progress)
+    with atomic_output_dir(root) as partial:
+        ds = LeRobotDataset.create(
+            repo_id,
+            fps=suite.fps,
+            features=features,
+            root=partial,
+            robot_type=getattr(suite, "robot_type", suite.name),
+            use_videos=False,
+        )
+        _write_episodes(suite, ds, report, episodes_per_task, max_attempts, hold_steps, progress)
+        report.wall_s = time.perf_counter() - t0
+        report.save(partial / "meta" / REPORT_NAME)
+    logger.info(
+        "Generated %d episodes (%d frames) in %.1f s at %s.",
+        report.total_episodes,
+        report.total_frames,
+        report.wall_s,
+        root,
+    )
+    return report
+
+
+def _write_episodes(
+    suite: ScriptedSuite,
+    ds: Any,
+    report: GenerationReport,
+    episodes_per_task: int,
+    max_attempts: int,
+    hold_steps: int | None,
+    progress: bool,
+) -> None:
+    """Roll out and save the successful demos of every task of ``report`` into ``ds`` (then finalize)."""
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=episodes_per_task * len(report.tasks), desc=f"generate {suite.name}", disable=not progress
+    )
     # LeRobot's save_episode runs a HF ``datasets.map`` per episode, each with its own progress bar:
     # silence those (restored below) so ours stays readable.
     hf_bars_were_on = _hf_progress_bars(False)
@@ -251,7 +291,7 @@ def generate_dataset(
             env = suite.make_env(tr.task)
             try:
                 while tr.successes < episodes_per_task and tr.attempts < max_attempts:
-                    ep_seed = episode_seed(seed, tr.task, tr.attempts)
+                    ep_seed = episode_seed(report.seed, tr.task, tr.attempts)
                     tr.attempts += 1
                     frames, ok, first = rollout_expert(suite, env, ep_seed, hold_steps)
                     if not ok:
@@ -276,18 +316,8 @@ def generate_dataset(
                 )  # fmt: skip
     finally:
         bar.close()
-        ds.finalize()
+        ds.finalize()  # closes the parquet writers, also when interrupted (the folder is then dropped)
         _hf_progress_bars(hf_bars_were_on)
-    report.wall_s = time.perf_counter() - t0
-    report.save(root / "meta" / REPORT_NAME)
-    logger.info(
-        "Generated %d episodes (%d frames) in %.1f s at %s.",
-        report.total_episodes,
-        report.total_frames,
-        report.wall_s,
-        root,
-    )
-    return report
 
 
 def load_report(root: Path | str) -> dict[str, Any]:
