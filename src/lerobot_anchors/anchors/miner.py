@@ -15,18 +15,23 @@ the old frames by how much they look like the new frames that conflict with them
    disagreement set; anchors are the old frames with the lowest scores.
 
 The module knows nothing of training or LeRobot: latents and disagreements are plain arrays. It is built
-to run on millions of frames: distances are only ever materialised for one batch of frames at a time, the
+to run on millions of frames: distances are only ever materialised for one block of frames at a time, the
 old latents are streamed block by block (never copied whole), the step-1 quantiles of large pasts use a
-seeded reference subsample of the old latents (while the nearest distance stays exact through a FAISS
-flat search over all of them), and all arrays handed to FAISS are float32 and C-contiguous. FAISS / scikit-learn are imported lazily so that importing this module (for
-:class:`MiningResult`, e.g. when loading a checkpoint) stays cheap. Thread counts are the caller's
-business (``OMP_NUM_THREADS`` / ``faiss.omp_set_num_threads``): nothing here changes them.
+seeded reference subsample of the old latents, and the step-1 nearest distance and the step-3 kNN go
+through the index :mod:`lerobot_anchors.anchors.index` picks by size: an exact search (FAISS flat, as
+always, for small problems) or, above ``FLAT_MAX_WORK`` multiply-adds, an IVF whose ``nprobe`` meets a
+recall target on a probe sample. Every search is recorded in :attr:`MiningResult.index`. With
+``device=...`` every kernel runs in torch on that device (CUDA when the policy is there). FAISS /
+scikit-learn / torch are imported lazily so that importing this module (for :class:`MiningResult`, e.g.
+when loading a checkpoint) stays cheap. Thread counts are the caller's business (``OMP_NUM_THREADS`` /
+``faiss.omp_set_num_threads`` / ``torch.set_num_threads``): nothing here changes them.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -34,12 +39,33 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from lerobot_anchors.anchors.index import (
+    DEFAULT_PROBE_SIZE,
+    DEFAULT_RECALL_RTOL,
+    DEFAULT_RECALL_TARGET,
+    FLAT_MAX_WORK,
+    INDEX_CHOICES,
+    IndexRecord,
+    IVFIndex,
+    Vectors,
+    choose_kind,
+    count_macs,
+    default_nlist,
+    exact_knn,
+    gemm_macs,
+    tune_nprobe,
+)
+from lerobot_anchors.anchors.index import search as knn_search
+from lerobot_anchors.anchors.memory import check_memory_limit
+
 logger = logging.getLogger(__name__)
 # faiss logs every SIMD variant it fails to load at INFO; only the one it loads matters.
 logging.getLogger("faiss.loader").setLevel(logging.WARNING)
 
 # Purpose constant of the reference-subsample generator: ``np.random.default_rng([seed, _REFERENCE_RNG])``.
 _REFERENCE_RNG = 0xA1
+# ... and of the step-3 recall-probe sample of old frames.
+_STEP3_PROBE_RNG = 0xA2
 # Upper bound on the number of float32 entries of one (batch x reference) distance block: 2^24 floats
 # = 64 MiB, so the step-1 memory stays bounded whatever ``batch_size`` and ``reference_size`` are.
 _MAX_BLOCK_ELEMENTS = 1 << 24
@@ -73,6 +99,10 @@ class MiningResult:
     k: int = 10  # effective k of step 3 (min(k, |S_OD|))
     seed: int = 0
     notes: list[str] = field(default_factory=list)  # degenerate cases that were handled
+    # One record per search (see anchors.index.IndexRecord.to_dict): exact or IVF, nlist / nprobe, the
+    # recall target and the recall measured on a probe sample, seconds.
+    index: list[dict[str, Any]] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per stage
 
     @property
     def skip_disagreement(self) -> bool:
@@ -103,6 +133,8 @@ class MiningResult:
             "k": int(self.k),
             "seed": int(self.seed),
             "notes": list(self.notes),
+            "index": [dict(r) for r in self.index],
+            "timings": {k: float(v) for k, v in self.timings.items()},
         }
 
     @classmethod
@@ -126,6 +158,8 @@ class MiningResult:
             k=int(data.get("k", 10)),
             seed=int(data.get("seed", 0)),
             notes=list(data.get("notes", [])),
+            index=[dict(r) for r in data.get("index", [])],
+            timings={k: float(v) for k, v in data.get("timings", {}).items()},
         )
 
     def summary(self) -> dict[str, Any]:
@@ -142,6 +176,8 @@ class MiningResult:
             "exact_quantiles": bool(self.exact_quantiles),
             "k": int(self.k),
             "notes": list(self.notes),
+            "index": [dict(r) for r in self.index],
+            "timings": {k: round(float(v), 4) for k, v in self.timings.items()},
         }
 
 
@@ -235,6 +271,7 @@ def _quantile_features(
         range(0, new.shape[0], rows), desc="miner step 1: distance quantiles", disable=not progress
     ):
         block = new[start : start + rows]
+        count_macs(block.shape[0] * ref.shape[0] * ref.shape[1])
         d = block @ ref.T  # (b, N_ref) float32
         d *= -2.0
         d += _sq_norms(block)[:, None]
@@ -243,6 +280,41 @@ def _quantile_features(
         np.sqrt(d, out=d)
         out[start : start + rows] = np.quantile(d, q, axis=1).T
         del d
+    return out
+
+
+def _quantile_features_torch(
+    new: Vectors, ref: Any, quantiles: Sequence[float], *, batch_size: int, progress: bool
+) -> np.ndarray:
+    """:func:`_quantile_features` in torch (any device): only the needed lower tail is selected.
+
+    ``np.quantile`` partitions whole rows; the features need at most the ``max(quantiles)`` tail, which
+    ``torch.topk`` selects at about half the cost. Interpolation is numpy's default ("linear"), so the
+    values agree with :func:`_quantile_features` up to float32 round-off.
+    """
+    import torch
+
+    from lerobot_anchors.anchors.index import sq_dists
+
+    n_ref = ref.shape[0]
+    pos = np.asarray(quantiles, dtype=np.float64) * (n_ref - 1)
+    lo, hi = np.floor(pos).astype(np.int64), np.ceil(pos).astype(np.int64)
+    frac = torch.as_tensor(pos - lo, dtype=torch.float32, device=new.device)
+    lo_t, hi_t = torch.as_tensor(lo, device=new.device), torch.as_tensor(hi, device=new.device)
+    kk = int(hi.max()) + 1
+    out = np.empty((new.n, len(quantiles)), dtype=np.float32)
+    ref_sq = (ref * ref).sum(1)
+    rows = _block_rows(batch_size, n_ref)
+    for start in tqdm(range(0, new.n, rows), desc="miner step 1: distance quantiles", disable=not progress):
+        d = sq_dists(new.rows(start, start + rows), ref, None, ref_sq).sqrt_()
+        tail = (
+            torch.topk(d, kk, dim=1, largest=False, sorted=False)[0].sort(dim=1)[0]
+            if kk < n_ref
+            else d.sort(1)[0]
+        )
+        a, b = tail[:, lo_t], tail[:, hi_t]
+        out[start : start + rows] = (a + (b - a) * frac).cpu().numpy()
+        del d, tail
     return out
 
 
@@ -263,6 +335,7 @@ def _exact_nearest(
     for start in tqdm(range(0, n_old, rows), desc="miner step 1: exact nearest", disable=not progress):
         index.reset()
         index.add(_prepare(old_raw[start : start + rows], center))
+        count_macs(index.ntotal * queries.shape[0] * dim)
         d2, _ = index.search(queries, 1)
         np.minimum(best, d2[:, 0], out=best)
     np.maximum(best, 0.0, out=best)
@@ -280,7 +353,9 @@ def _median_knn_scores(
     n_old = old_raw.shape[0]
     scores = np.empty(n_old, dtype=np.float64)
     for start in tqdm(range(0, n_old, batch_size), desc="miner step 3: anchor scores", disable=not progress):
-        d2, _ = index.search(_prepare(old_raw[start : start + batch_size], center), k)
+        block = _prepare(old_raw[start : start + batch_size], center)
+        count_macs(block.shape[0] * targets.shape[0] * targets.shape[1])
+        d2, _ = index.search(block, k)
         np.maximum(d2, 0.0, out=d2)
         scores[start : start + batch_size] = np.median(np.sqrt(d2), axis=1)
     return scores
@@ -334,6 +409,12 @@ def mine_anchors(
     batch_size: int = 4096,
     seed: int = 0,
     progress: bool = False,
+    index: str = "auto",
+    recall_target: float = DEFAULT_RECALL_TARGET,
+    recall_rtol: float = DEFAULT_RECALL_RTOL,
+    probe_size: int = DEFAULT_PROBE_SIZE,
+    device: Any = None,
+    memory_limit_gb: float | None = None,
 ) -> MiningResult:
     """Rank old frames as Memory Anchors (paper Algorithm 1).
 
@@ -351,16 +432,41 @@ def mine_anchors(
         k: neighbours of the step-3 median-kNN score (capped at the size of the disagreement set).
         quantiles: lower-tail quantiles of the step-1 features; 0.0 means the nearest distance.
         reference_size: above this many old frames, the step-1 quantiles are computed over a seeded
-            random subsample of this size (the nearest distance stays exact over all old frames).
+            random subsample of this size (the nearest distance is searched over all old frames).
         batch_size: frames per distance block / FAISS query batch (memory is bounded per batch).
-        seed: seeds the reference subsample and k-means.
+        seed: seeds the reference subsample, k-means, and the IVF training and probe samples.
         progress: show tqdm bars.
+        index: the step-1 nearest-neighbour and step-3 kNN searches: ``"flat"`` (exact), ``"ivf"``, or
+            ``"auto"``: exact while a search costs at most ``anchors.index.FLAT_MAX_WORK`` multiply-adds,
+            IVF above (see :mod:`lerobot_anchors.anchors.index`). Small problems are exact either way.
+        recall_target: an IVF search probes the fewest lists whose recall@k on ``probe_size`` seeded
+            queries (checked against an exact search of them) reaches this.
+        recall_rtol: for that recall, a neighbour within ``(1 + recall_rtol)`` x the true k-th distance
+            counts as found (0: strict recall; both are recorded).
+        probe_size: queries of that recall check.
+        device: None: numpy / FAISS on the CPU (and torch on the CPU for the IVF searches). A torch
+            device (``"cuda"``, ``"cpu"``): every distance block, quantile and kNN in torch on it.
+        memory_limit_gb: raise :class:`~lerobot_anchors.anchors.memory.MiningMemoryError` before any
+            work when the estimated memory (latents included) exceeds it; None or 0: no check.
 
     Returns:
         A :class:`MiningResult`. Degenerate inputs are handled, not rejected: fewer than two distinct
         step-1 features make every new frame overlapping (noted in ``notes``); an empty step-2 set falls
-        back to the overlap set (``fallback``).
+        back to the overlap set (``fallback``). ``index`` records every search made; ``timings`` the
+        seconds of each stage.
     """
+    # The memory check needs only the shapes, so it runs before anything touches the latents.
+    shape_old, shape_new = np.shape(old_latents), np.shape(new_latents)
+    if len(shape_old) == 2 and len(shape_new) == 2:
+        check_memory_limit(
+            shape_old[0],
+            shape_new[0],
+            shape_old[1],
+            memory_limit_gb,
+            reference_size=reference_size,
+            k=k,
+            latent_itemsize=max(4, np.asarray(old_latents[:1]).dtype.itemsize),
+        )
     old_raw = _check_latents("old_latents", old_latents)
     new_raw = _check_latents("new_latents", new_latents)
     n_old, dim = old_raw.shape
@@ -404,10 +510,44 @@ def mine_anchors(
         raise ValueError(f"reference_size={reference_size!r} and batch_size={batch_size!r} must be >= 1.")
     if int(seed) != seed or seed < 0:
         raise ValueError(f"seed={seed!r} must be a non-negative integer.")
+    if index not in INDEX_CHOICES:
+        raise ValueError(f"index={index!r} must be one of {INDEX_CHOICES}.")
+    if not (math.isfinite(recall_target) and 0 < recall_target <= 1):
+        raise ValueError(f"recall_target={recall_target!r} must be in (0, 1].")
+    if not (math.isfinite(recall_rtol) and recall_rtol >= 0):
+        raise ValueError(f"recall_rtol={recall_rtol!r} must be >= 0.")
+    if int(probe_size) != probe_size or probe_size < 1:
+        raise ValueError(f"probe_size={probe_size!r} must be a whole number >= 1.")
     k, seed, batch_size = int(k), int(seed), int(batch_size)
 
+    timings: dict[str, float] = {}
+    records: list[dict[str, Any]] = []
+    t_stage = time.perf_counter()
+
+    def lap(name: str) -> None:
+        nonlocal t_stage
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - t_stage
+        t_stage = now
+
+    # Torch runs every kernel when a device is named, and at the scale where the IVF takes over (its
+    # lower-tail selection is also cheaper than np.quantile's). Below it, the numpy / FAISS path is kept
+    # unchanged so that small runs give exactly the results they always gave.
+    use_torch = device is not None or (
+        index == "ivf" or (index == "auto" and n_old * n_new * dim > FLAT_MAX_WORK)
+    )
+    tdev = None
+    if use_torch:
+        import torch
+
+        tdev = torch.device("cpu" if device is None else device)
+
     center = old_raw.mean(axis=0, dtype=np.float64).astype(np.float32)
-    new = _prepare(new_raw, center)
+    # numpy path: one centred float32 copy of the new latents (as always). torch path: the new latents are
+    # centred block by block as well, so that at scale the only full-size arrays are the caller's.
+    new = _prepare(new_raw, center) if tdev is None else None
+    new_src = None if tdev is None else Vectors(new_raw, center, tdev)
+    lap("prepare")
 
     # ---- step 1: observation overlap -------------------------------------------------------------
     exact = n_old <= reference_size
@@ -416,16 +556,61 @@ def mine_anchors(
     else:
         rng = np.random.default_rng([seed, _REFERENCE_RNG])
         ref = _prepare(old_raw[np.sort(rng.choice(n_old, size=int(reference_size), replace=False))], center)
-    features = _quantile_features(new, ref, qs, batch_size=batch_size, progress=progress)
+    if tdev is None:
+        features = _quantile_features(new, ref, qs, batch_size=batch_size, progress=progress)
+    else:
+        features = _quantile_features_torch(
+            new_src, torch.from_numpy(ref).to(tdev), qs, batch_size=batch_size, progress=progress
+        )
+    records.append(
+        IndexRecord(
+            stage="step1_quantiles",
+            kind="flat",
+            n_index=int(ref.shape[0]),
+            n_query=n_new,
+            dim=dim,
+            k=0,
+            device=str(tdev or "cpu (numpy)"),
+            reason="all old frames" if exact else f"seeded reference subsample of {ref.shape[0]} old frames",
+            seconds=time.perf_counter() - t_stage,
+            macs=int(n_new) * int(ref.shape[0]) * int(dim),
+        ).to_dict()
+    )
     del ref
+    lap("step1_quantiles")
     nearest_cols = [i for i, q in enumerate(qs) if q == 0.0]
     if not exact and nearest_cols:
         # The nearest distance is the one statistic a subsample gets badly wrong (it can only be
-        # larger), so it comes from an exact search over every old latent.
-        nn = _exact_nearest(old_raw, center, new, progress=progress)
+        # larger), so it is searched over every old latent: exactly, or through an IVF at scale.
+        kind, _ = choose_kind(n_old, n_new, dim, index)
+        if kind == "flat" and tdev is None:
+            t0, m0 = time.perf_counter(), gemm_macs()
+            nn = _exact_nearest(old_raw, center, new, progress=progress)
+            rec = IndexRecord(
+                stage="step1_nearest", kind="flat", n_index=n_old, n_query=n_new, dim=dim, k=1,
+                device="cpu (faiss)", reason=choose_kind(n_old, n_new, dim, index)[1],
+                seconds=time.perf_counter() - t0, macs=gemm_macs() - m0,
+            )  # fmt: skip
+        else:
+            d2, _, rec = knn_search(
+                Vectors(old_raw, center, tdev),
+                new_src,
+                1,
+                stage="step1_nearest",
+                index=index,
+                recall_target=recall_target,
+                recall_rtol=recall_rtol,
+                probe_size=probe_size,
+                seed=seed,
+                progress=progress,
+            )
+            nn = d2[:, 0].sqrt().cpu().numpy()
+        records.append(rec.to_dict())
         for c in nearest_cols:
             features[:, c] = nn
+    lap("step1_nearest")
     overlap, thresholds, notes = _two_means_overlap(features, seed)
+    lap("step1_kmeans")
 
     # ---- step 2: action disagreement -------------------------------------------------------------
     fallback: str | None = None
@@ -455,12 +640,33 @@ def mine_anchors(
             fallback,
         )
         selected = overlap
+    lap("step2")
 
     # ---- step 3: median-kNN retrieval ------------------------------------------------------------
     k_eff = min(k, len(selected))
-    scores = _median_knn_scores(
-        old_raw, center, np.ascontiguousarray(new[selected]), k_eff, batch_size=batch_size, progress=progress
-    )
+    kind, reason = choose_kind(len(selected), n_old, dim, index)
+    if kind == "flat" and tdev is None:
+        t0, m0 = time.perf_counter(), gemm_macs()
+        targets = np.ascontiguousarray(new[selected])
+        scores = _median_knn_scores(old_raw, center, targets, k_eff, batch_size=batch_size, progress=progress)
+        rec = IndexRecord(
+            stage="step3_knn", kind="flat", n_index=len(selected), n_query=n_old, dim=dim, k=k_eff,
+            device="cpu (faiss)", reason=reason, seconds=time.perf_counter() - t0, macs=gemm_macs() - m0,
+        )  # fmt: skip
+    else:
+        scores, rec = _median_knn_scores_torch(
+            old_raw,
+            center,
+            new_src.take(np.asarray(selected, dtype=np.int64)),
+            k_eff,
+            index=index,
+            recall_target=recall_target,
+            recall_rtol=recall_rtol,
+            probe_size=probe_size,
+            seed=seed,
+            progress=progress,
+        )
+    records.append(rec.to_dict())
     ranking = np.argsort(scores, kind="stable").astype(np.int64)
     if n_anchors is not None:
         n_keep = int(n_anchors)
@@ -468,6 +674,7 @@ def mine_anchors(
         n_keep = math.ceil(anchor_share * n_old - 1e-9)
     else:
         n_keep = n_old
+    lap("step3")
 
     result = MiningResult(
         anchor_indices=ranking[:n_keep],
@@ -483,6 +690,58 @@ def mine_anchors(
         k=k_eff,
         seed=seed,
         notes=notes,
+        index=records,
+        timings=timings,
     )
     logger.info("Memory Anchor miner: %s", result.summary())
     return result
+
+
+def _median_knn_scores_torch(
+    old_raw: np.ndarray,
+    center: np.ndarray,
+    targets: Any,
+    k: int,
+    *,
+    index: str,
+    recall_target: float,
+    recall_rtol: float,
+    probe_size: int,
+    seed: int,
+    progress: bool,
+) -> tuple[np.ndarray, IndexRecord]:
+    """Step 3 in torch: old latents (streamed in blocks) are the queries, the disagreement set the index.
+
+    Exact search streams query blocks against the (small) target set; the IVF path indexes the targets
+    and needs the queries centred on the device, which it takes one block of old frames at a time.
+    """
+
+    n_old, dim = old_raw.shape
+    n_t = targets.shape[0]
+    kind, reason = choose_kind(n_t, n_old, dim, index)
+    tgt = Vectors(targets, None, targets.device)
+    scores = np.empty(n_old, dtype=np.float64)
+    t0, m0 = time.perf_counter(), gemm_macs()
+    rec = IndexRecord(
+        stage="step3_knn", kind=kind, n_index=n_t, n_query=n_old, dim=dim, k=k, device=str(targets.device),
+        reason=reason,
+    )  # fmt: skip
+    old_src = Vectors(old_raw, center, targets.device)
+    # Queries are taken in blocks of old frames so that no centred copy of the past is made.
+    rows = max(1, min(n_old, 1 << 14))
+    ivf = None
+    nprobe = None
+    if kind == "ivf":
+        # Tune nprobe once on a seeded probe sample of old frames, then search every block with it.
+        ivf = IVFIndex(tgt, default_nlist(n_t, n_old), seed=seed, progress=progress, desc="miner step3_knn")
+        rng = np.random.default_rng([seed, _STEP3_PROBE_RNG])
+        probes = old_src.take(np.sort(rng.choice(n_old, size=min(n_old, probe_size), replace=False)))
+        nprobe = tune_nprobe(ivf, probes, k, recall_target, rec, recall_rtol=recall_rtol, progress=progress)
+    lo, hi = (k - 1) // 2, k // 2  # the median of k sorted values: mean of positions lo and hi
+    for start in tqdm(range(0, n_old, rows), desc="miner step 3: anchor scores", disable=not progress):
+        q = old_src.rows(start, start + rows)
+        d2 = exact_knn(tgt, q, k)[0] if ivf is None else ivf.search(q, k, nprobe)[0]
+        d = d2.sqrt().double()  # ascending per row
+        scores[start : start + rows] = (0.5 * (d[:, lo] + d[:, hi])).cpu().numpy()
+    rec.seconds, rec.macs = time.perf_counter() - t0, gemm_macs() - m0
+    return scores, rec
