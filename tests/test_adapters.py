@@ -220,6 +220,72 @@ def test_image_latent_shape_and_eval_mode_center_crop(tmp_path):
     assert adapter.denoise_from(batch, 0.2, _gen(0)).shape == (10, 8, 2)
 
 
+def test_loss_per_sample_is_deterministic_in_train_mode_with_random_crop(tmp_path):
+    """MIR's before/after pair: in train mode RandomCrop (and BatchNorm stats) must not differ between calls."""
+    root = tmp_path / "img"
+    _write_image_dataset(root)
+    cfg = _config(
+        crop_shape=(56, 56),
+        crop_is_random=True,
+        pretrained_backbone_weights=None,
+        use_group_norm=False,  # keep ResNet's BatchNorm: its running stats must survive a scoring pass
+        spatial_softmax_num_keypoints=8,
+    )
+    ds, policy, pre = _load(root, REPO + "_img", cfg)
+    batch = _tensors(_batch(ds, pre, range(len(ds))))
+    adapter = make_adapter(policy)
+    policy.train()
+    gens = lambda: [_gen(i) for i in range(10)]  # noqa: E731
+    # Without the adapter's switch, two train-mode passes see different random crops.
+    raw1, raw2 = adapter._loss_per_sample(batch, gens()), adapter._loss_per_sample(batch, gens())
+    assert not torch.allclose(raw1, raw2)
+    bn = next(m for m in policy.modules() if isinstance(m, nn.BatchNorm2d))
+    stats = bn.running_mean.clone(), bn.running_var.clone(), bn.num_batches_tracked.clone()
+    first = adapter.loss_per_sample(batch, gens())
+    second = adapter.loss_per_sample(batch, gens())
+    torch.testing.assert_close(first, second, rtol=0, atol=0)
+    assert first.shape == (10,) and first.requires_grad  # gradients still flow (GSS)
+    assert torch.equal(bn.running_mean, stats[0]) and torch.equal(bn.running_var, stats[1])
+    assert torch.equal(bn.num_batches_tracked, stats[2])
+    # Still the train-mode loss otherwise: BatchNorm normalises with batch statistics, as in training.
+    assert bn.training and policy.diffusion.rgb_encoder.training
+    policy.eval()
+    assert not torch.allclose(adapter.loss_per_sample(batch, gens()), first)
+
+
+def test_deterministic_augmentations_switches_only_dropout_and_the_named_modules():
+    from lerobot_anchors.adapters import deterministic_augmentations
+
+    net = nn.Sequential(nn.Linear(4, 4), nn.Dropout(0.5), nn.Sequential(nn.BatchNorm1d(4), nn.Dropout(0.5)))
+    owner = net[2]
+    net.train()
+    x = torch.randn(8, 4)
+    with deterministic_augmentations(net, [owner]):
+        assert not net[1].training and not owner[1].training and not owner.training
+        assert net.training and owner[0].training  # not recursive: BatchNorm keeps train mode
+        a, b = net(x), net(x)
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert all(m.training for m in net.modules())
+    torch.testing.assert_close(owner[0].running_mean, torch.zeros(4))  # the scoring passes left no trace
+
+
+def test_default_threshold_table_and_dependency_messages():
+    from lerobot_anchors.adapters import ADAPTERS, DEFAULT_DISAGREEMENT_THRESHOLD, adapter_dependency_error
+
+    assert set(DEFAULT_DISAGREEMENT_THRESHOLD) == set(ADAPTERS)
+    assert DEFAULT_DISAGREEMENT_THRESHOLD["diffusion"] == "heldout"
+    assert {DEFAULT_DISAGREEMENT_THRESHOLD[t] for t in ("pi0", "pi05", "smolvla")} == {"top_share"}
+    assert adapter_dependency_error("diffusion") is None
+    message = adapter_dependency_error("act")
+    assert "supported policy types: diffusion, pi0, pi05, smolvla" in message
+    import importlib.util
+
+    if importlib.util.find_spec("transformers") is None:  # e.g. the main venv without the [vla] extra
+        assert "lerobot_policy_anchors[vla]" in adapter_dependency_error("pi0")
+    else:
+        assert adapter_dependency_error("pi0") is None
+
+
 # ----------------------------------------------------------------------------------------------------------
 # schedule / denoise_from
 # ----------------------------------------------------------------------------------------------------------

@@ -36,8 +36,8 @@ GeneratorLike = torch.Generator | Sequence[torch.Generator] | None
 class PolicyAdapter(Protocol):
     """What the anchor miner and the trainer may ask of a policy.
 
-    Implementations must run everything in eval mode under ``torch.inference_mode()`` and leave the policy
-    exactly as they found it (training flags, scheduler state, RNG-free unless a generator is given).
+    Implementations must run the latent and the disagreement in eval mode under ``torch.inference_mode()``
+    (``loss_per_sample`` keeps the mode and gradients) and leave the policy exactly as they found it (training flags, scheduler state, RNG-free unless a generator is given).
     Optional fast path used by ``encode_frames`` when present:
     ``encode_and_disagreement(batch, level, generator) -> (latents, disagreement)`` (one observation pass).
     """
@@ -80,6 +80,22 @@ class PolicyAdapter(Protocol):
     def action_disagreement(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor:
         """(B,) distance between :meth:`denoise_from` and the label chunk (see :func:`chunk_disagreement`)."""
         ...
+
+    def loss_per_sample(self, batch: dict, generator: GeneratorLike = None) -> Tensor:
+        """(B,) training loss per frame, noise fixed by ``generator`` (MIR, GSS); gradients flow, random
+        augmentations off (:func:`deterministic_augmentations`), the policy's train/eval mode otherwise kept."""
+        ...
+
+
+def bind_policy(adapter: object, policy: nn.Module, cls: type) -> nn.Module:
+    """The unwrapped ``policy`` if it is a ``cls``; a TypeError pointing at ``make_adapter`` otherwise."""
+    policy = unwrap_policy(policy)
+    if not isinstance(policy, cls):
+        raise TypeError(
+            f"{type(adapter).__name__} needs a lerobot {cls.__name__}, got {type(policy).__name__}; use "
+            "lerobot_anchors.adapters.make_adapter(policy) to pick the adapter for other policy types"
+        )
+    return policy
 
 
 def unwrap_policy(policy: nn.Module) -> nn.Module:
@@ -193,6 +209,47 @@ def eval_mode(module: nn.Module) -> Iterator[None]:
     finally:
         for m, was_training in flags:
             m.training = was_training
+
+
+@contextlib.contextmanager
+def deterministic_augmentations(module: nn.Module, augmenters: Sequence[nn.Module] = ()) -> Iterator[None]:
+    """Switch ``module``'s random augmentations and dropout to their eval behaviour; keep everything else.
+
+    Why: MIR scores a candidate frame by the change of its loss across a virtual update, and GSS compares
+    per-frame gradients. In train mode an image policy draws a new random crop (and dropout masks) on
+    every pass, so the "before" and "after" losses of one frame were computed on different inputs; the
+    difference then measures the augmentation, not the interference. Inside this context:
+
+    * every ``augmenters`` module gets ``training = False`` on *that module only* (e.g. diffusion's
+      ``DiffusionRgbEncoder``, whose own flag chooses RandomCrop vs CenterCrop), so its sub-modules keep
+      their mode (a train-mode BatchNorm still normalises with batch statistics, as in training);
+    * every dropout layer (``nn.Dropout*``) behaves as in eval (identity);
+    * BatchNorm running statistics updated by a train-mode pass are put back afterwards: a scoring pass
+      is not a training step.
+
+    Gradients are untouched (no ``no_grad``), so GSS can still back-propagate the loss computed inside.
+    """
+    chosen = {id(m): m for m in augmenters}
+    for m in module.modules():
+        if isinstance(m, nn.modules.dropout._DropoutNd):
+            chosen[id(m)] = m
+    flags = [(m, m.training) for m in chosen.values()]
+    bn_stats = [
+        (m, {k: v.detach().clone() for k, v in m.named_buffers(recurse=False) if v is not None})
+        for m in module.modules()
+        if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training and m.track_running_stats
+    ]
+    for m, _ in flags:
+        m.training = False
+    try:
+        yield
+    finally:
+        for m, was_training in flags:
+            m.training = was_training
+        with torch.no_grad():
+            for m, buffers in bn_stats:
+                for name, value in buffers.items():
+                    getattr(m, name).copy_(value)
 
 
 class AdapterBase(ABC):

@@ -19,11 +19,12 @@ from torch import Tensor, nn
 from .base import (
     AdapterBase,
     GeneratorLike,
+    bind_policy,
     check_level,
+    deterministic_augmentations,
     eval_mode,
     randn,
     scheduler_generator,
-    unwrap_policy,
 )
 
 logger = logging.getLogger(__name__)
@@ -43,13 +44,7 @@ class DiffusionAdapter(AdapterBase):
     def __init__(self, policy: nn.Module) -> None:
         from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
-        policy = unwrap_policy(policy)
-        if not isinstance(policy, DiffusionPolicy):
-            raise TypeError(
-                f"DiffusionAdapter needs a lerobot DiffusionPolicy, got {type(policy).__name__}; "
-                "use lerobot_anchors.adapters.make_adapter(policy) to pick the adapter for other policy types"
-            )
-        self.policy = policy
+        self.policy = policy = bind_policy(self, policy, DiffusionPolicy)
         self.model = policy.diffusion
         self.config = policy.config
 
@@ -190,8 +185,21 @@ class DiffusionAdapter(AdapterBase):
         Noise and timestep are drawn from ``generator`` (one per row for frame-wise determinism), so two
         calls with equally seeded generators score the same noised samples: what MIR needs to compare a
         frame's loss before and after a virtual update, and what GSS needs for per-frame gradients.
-        Gradients flow (no inference mode); the policy's train/eval mode is left as it is.
+        Gradients flow (no inference mode); the policy's train/eval mode is left as it is, except that the
+        random crop of the image encoders is replaced by their eval-mode center crop (and dropout is off,
+        BatchNorm running stats are restored: :func:`~lerobot_anchors.adapters.base.deterministic_augmentations`),
+        so two calls with equal generators score exactly the same inputs even in train mode.
         """
+        with deterministic_augmentations(self.policy, self.augmentation_modules()):
+            return self._loss_per_sample(batch, generator)
+
+    def augmentation_modules(self) -> list[nn.Module]:
+        """The modules whose own ``training`` flag switches on a random augmentation (RandomCrop)."""
+        from lerobot.policies.diffusion.modeling_diffusion import DiffusionRgbEncoder
+
+        return [m for m in self.policy.modules() if isinstance(m, DiffusionRgbEncoder)]
+
+    def _loss_per_sample(self, batch: dict, generator: GeneratorLike) -> Tensor:
         prepared = self._prepare(batch)
         global_cond = self.model._prepare_global_conditioning(prepared)
         trajectory = self._label_chunk(prepared)
