@@ -23,6 +23,14 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
+def tracking_off() -> list[str]:
+    """The flag that turns the installed LeRobot's experiment tracker off for local batch jobs: ``wandb`` is
+    off by default on 0.6.1, ``trackio`` is on by default on 0.7 (it would log every job to a local DB)."""
+    from lerobot_anchors.compat import tracking_flag_prefix
+
+    return ["--trackio.enable=false"] if tracking_flag_prefix() == "trackio" else []
+
+
 # A small diffusion policy that trains on one CPU thread in ~0.1 s per step at batch 64 (low-dim).
 CPU_POLICY: list[str] = [
     "--policy.type=diffusion",

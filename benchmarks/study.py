@@ -29,7 +29,9 @@ import numpy as np
 
 from lerobot_anchors.eval.metrics import auc, fwt, mean_sem, nbt, task_conflict_nbt, top_conflict_pairs
 from lerobot_anchors.eval.plots import plot_comparison, plot_sweep
-from lerobot_anchors.studies import CPU_POLICY, GPU_POLICY, Job, load_run, run_jobs
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/ is a folder of scripts, not a package
+from jobs import CPU_POLICY, GPU_POLICY, Job, load_run, run_jobs, tracking_off  # noqa: E402
 
 SUITES = {
     # short name -> (env.task vocabulary, training tasks)
@@ -56,18 +58,18 @@ def all_conditions() -> dict[str, list[str]]:
         for share in (0.1, 0.2):
             out[f"anchor{int(share * 100)}@{label}"] = [
                 "--continual.sampler=anchor",
-                f"--continual.miner.anchor_share={share}",
+                f"--continual.anchor.anchor_share={share}",
                 *budget,
             ]
         out[f"anchor_no_dis20@{label}"] = [
             "--continual.sampler=anchor_no_disagreement",
-            "--continual.miner.anchor_share=0.2",
+            "--continual.anchor_no_disagreement.anchor_share=0.2",
             *budget,
         ]
         for x in (0.01, 0.05, 0.10):
             out[f"minus{int(x * 100)}pct@{label}"] = [
                 "--continual.sampler=random_minus_anchors",
-                f"--continual.miner.removal_share={x}",
+                f"--continual.random_minus_anchors.removal_share={x}",
                 *budget,
             ]
     return out
@@ -211,7 +213,7 @@ def main(argv=None) -> int:
         "--continual.eval.batch_size=10",
         "--continual.heldout_episodes=2",
         "--log_freq=200",
-        "--num_workers=0",
+        *tracking_off(),
     ]
     jobs: dict[tuple[str, int, int], Job] = {}
     for name, cargs in conds.items():

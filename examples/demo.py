@@ -19,7 +19,10 @@ from pathlib import Path
 import numpy as np
 
 from lerobot_anchors.eval.metrics import pairwise_delta
-from lerobot_anchors.studies import CPU_POLICY, Job, format_matrix, load_run, run_jobs
+
+# The resumable job runner is shared with the studies (benchmarks/jobs.py).
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+from jobs import CPU_POLICY, Job, format_matrix, load_run, run_jobs, tracking_off  # noqa: E402
 
 DEFAULT_TASKS = ["push_left", "push_right", "push_far"]
 
@@ -81,13 +84,13 @@ def main(argv=None) -> int:
         f"--continual.buffer.budget={args.budget}",
         "--continual.buffer.unit=fraction",
         f"--continual.replay_share={args.replay_share}",
-        f"--continual.miner.anchor_share={args.anchor_share}",
+        f"--continual.anchor.anchor_share={args.anchor_share}",
         f"--continual.eval.n_episodes={args.eval_episodes}",
         "--continual.eval.batch_size=10",
         "--continual.heldout_episodes=2" if not args.quick else "--continual.heldout_episodes=1",
         f"--seed={args.seed}",
         "--log_freq=200",
-        "--num_workers=0",
+        *tracking_off(),
     ]
     jobs = [
         Job("RandER", out / "runs" / "random", [*common, "--continual.sampler=random"]),

@@ -13,6 +13,15 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("WANDB_MODE", "disabled")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
+def _tracking_off() -> list[str]:
+    """LeRobot 0.7 turns trackio on by default (a local DB under ~/.cache); the tests keep it off."""
+    from lerobot_anchors.compat import tracking_flag_prefix
+
+    return ["--trackio.enable=false"] if tracking_flag_prefix() == "trackio" else []
+
+
+TRACKING_OFF = _tracking_off()
+
 # A DiffusionPolicy small enough for CPU tests (~30k parameters), as CLI flags.
 TINY_POLICY = [
     "--policy.type=diffusion",
@@ -25,6 +34,7 @@ TINY_POLICY = [
     "--policy.diffusion_step_embed_dim=16",
     "--policy.num_inference_steps=4",
     "--policy.noise_scheduler_type=DDIM",
+    *TRACKING_OFF,
 ]
 TINY_TASKS = ["reach the left target", "reach the right target", "reach the far target"]
 
@@ -36,8 +46,12 @@ def make_lowdim_dataset(
     episodes_per_task: int = 4,
     length: int = 30,
     seed=0,
+    nan_at: tuple[int, int] | None = None,
 ):
-    """A real LeRobot v3 dataset: state (4), env state (6), action (2); each task pushes the action one way."""
+    """A real LeRobot v3 dataset: state (4), env state (6), action (2); each task pushes the action one way.
+
+    ``nan_at=(episode, frame)`` puts a NaN into that frame's ``observation.state`` (bad-input tests).
+    """
     from lerobot.datasets import LeRobotDataset
 
     features = {
@@ -54,11 +68,14 @@ def make_lowdim_dataset(
     for ep in range(episodes_per_task * len(tasks)):
         task = tasks[ep % len(tasks)]
         pos = rng.normal(size=2).astype(np.float32) * 0.1
-        for _ in range(length):
+        for frame in range(length):
             act = directions[task] * 0.1 + rng.normal(size=2).astype(np.float32) * 0.01
+            state = np.concatenate([pos, act]).astype(np.float32)
+            if nan_at == (ep, frame):
+                state[1] = np.nan
             ds.add_frame(
                 {
-                    "observation.state": np.concatenate([pos, act]).astype(np.float32),
+                    "observation.state": state,
                     "observation.environment_state": np.concatenate([pos, -pos, [0.0, 1.0]]).astype(
                         np.float32
                     ),
@@ -99,3 +116,67 @@ def fetch_dataset(tmp_path_factory) -> tuple[str, Path]:
         progress=False,
     )
     return "local/fg", root
+
+
+# ---- subprocess helpers for CLI tests (shared by the bad-input, generate and push tests) ---------------
+
+
+def console_script(name: str) -> Path:
+    """The installed console script ``name`` of the interpreter running the tests (its venv's bin/)."""
+    import sys
+
+    path = Path(sys.executable).parent / name
+    if not path.exists():
+        pytest.skip(f"console script {name} is not installed next to {sys.executable}")
+    return path
+
+
+def cli_env(**overrides: str | None) -> dict[str, str]:
+    """The tests' environment for a CLI subprocess: one thread, offline hub, no wandb; ``None`` removes."""
+    env = {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "MKL_NUM_THREADS": "1",
+        "HF_HUB_OFFLINE": "1",
+        "WANDB_MODE": "disabled",
+        "MUJOCO_GL": "egl",
+    }
+    for key, value in overrides.items():
+        if value is None:
+            env.pop(key, None)
+        else:
+            env[key] = value
+    return env
+
+
+def run_cli(name: str, *args: str, env: dict[str, str] | None = None, timeout: float = 300, cwd=None):
+    """Run console script ``name`` with ``args``; returns the ``CompletedProcess`` (text, captured)."""
+    import subprocess
+
+    return subprocess.run(
+        [str(console_script(name)), *args],
+        env=env or cli_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+    )
+
+
+def assert_clean_error(code: int, err: str, expected_code: int, *needles: str) -> str:
+    """A CLI refused cleanly: exit code, no traceback, and one ``<prog>: ...`` line naming every needle.
+
+    Returns that line.
+    """
+    assert code == expected_code, f"exit {code}, expected {expected_code}; stderr:\n{err[-3000:]}"
+    assert "Traceback" not in err, err[-3000:]
+    lines = [line for line in err.splitlines() if line.startswith("lerobot-")]
+    assert len(lines) == 1, f"expected one error line, got {lines!r}; stderr:\n{err[-3000:]}"
+    for needle in needles:
+        assert needle in lines[0], f"{needle!r} not in the error line {lines[0]!r}"
+    return lines[0]
+
+
+def tree_listing(root: Path) -> list[str]:
+    """Every path under ``root`` (relative, sorted, hidden ones included): to assert nothing was written."""
+    return sorted(str(p.relative_to(root)) for p in Path(root).rglob("*"))

@@ -10,7 +10,8 @@ import torch
 from test_trainer_e2e import BIN, ENV, continual_args, read, task_dirs
 
 from lerobot_anchors.samplers import BufferManifest
-from lerobot_anchors.train.baselines import frame_gradients, gss_greedy, mir_select
+from lerobot_anchors.samplers.strategies.gss import frame_gradients, gss_greedy
+from lerobot_anchors.samplers.strategies.mir import mir_select
 
 
 def test_gss_greedy_keeps_the_diverse_gradients():

@@ -44,7 +44,8 @@ def test_lerobot_train_help_lists_continual_flags():
         "--continual.buffer.budget",
         "--continual.buffer.unit",
         "--continual.replay_share",
-        "--continual.miner.anchor_share",
+        "--continual.anchor.anchor_share",
+        "--continual.mir.candidates",
         "--continual.eval.n_episodes",
         "--continual.steps_per_task",
     ):
@@ -104,15 +105,21 @@ BAD = [
 
 @pytest.mark.parametrize("flags,needle,allowed", BAD, ids=[b[1][:30] for b in BAD])
 def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle, allowed):
+    """In-process: parse the flags as the CLI does, then the checks that run before any data or weight."""
+    from test_registry import parse
+
+    from lerobot_anchors.errors import ContinualConfigError
+    from lerobot_anchors.train.context import build_context
+    from lerobot_anchors.train.entry import prepare_config
+
     repo_id, root = tiny_dataset
     base_tasks = (
         []
         if any(f.startswith("--continual.tasks") for f in flags)
         else ["--continual.tasks=[reach the left target,reach the right target]"]
     )
-    out = run(
+    cfg = parse(
         [
-            str(BIN / "lerobot-continual-train"),
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={root}",
             *TINY_POLICY,
@@ -122,13 +129,16 @@ def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle,
             f"--output_dir={tmp_path / 'bad'}",
         ]
     )
-    assert out.returncode == 2, out.stderr[-3000:]
-    assert needle in out.stderr and allowed in out.stderr, out.stderr[-2000:]
-    assert not (tmp_path / "bad" / "checkpoints").exists()  # refused before any training
+    with pytest.raises(ContinualConfigError) as err:
+        prepare_config(cfg)
+        build_context(cfg)
+    assert needle in str(err.value) and allowed in str(err.value), str(err.value)
+    assert not (tmp_path / "bad").exists()  # refused before anything was written
 
 
 def test_lerobot_train_routes_continual_flags(tiny_dataset, tmp_path):
-    """``lerobot-train --continual.sampler=...`` reaches the continual trainer (here: its validation)."""
+    """``lerobot-train --continual.sampler=...`` reaches the continual trainer (here: its validation), and
+    the exit-code contract holds through the installed console script: 2, one line, no traceback."""
     repo_id, root = tiny_dataset
     out = run(
         [
@@ -143,3 +153,4 @@ def test_lerobot_train_routes_continual_flags(tiny_dataset, tmp_path):
     )
     assert out.returncode == 2
     assert "--continual.sampler='nonsense'" in out.stderr
+    assert "Traceback" not in out.stderr

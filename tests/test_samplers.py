@@ -10,9 +10,7 @@ import numpy as np
 import pytest
 
 from lerobot_anchors.anchors import MiningResult, mine_anchors
-from lerobot_anchors.config import SAMPLERS as CONFIG_SAMPLERS
 from lerobot_anchors.samplers import (
-    SAMPLERS,
     Budget,
     BufferManifest,
     PastData,
@@ -101,8 +99,12 @@ def test_budget_validation(value: float, unit: str, match: str) -> None:
 # ---- samplers ----------------------------------------------------------------------------------
 
 
-def test_sampler_names_match_config() -> None:
-    assert tuple(SAMPLERS) == tuple(CONFIG_SAMPLERS)
+def test_build_manifest_refuses_options_of_other_strategies() -> None:
+    past, _ = make_past()
+    with pytest.raises(ValueError, match="has no option"):
+        build_manifest("random", past, Budget(10, "frames"), seed=0, task_index=3, anchor_share=0.1)
+    with pytest.raises(ValueError, match="anchor_share"):
+        build_manifest("anchor", past, Budget(10, "frames"), seed=0, task_index=3, anchor_share=1.5)
 
 
 def test_none_and_empty_past() -> None:
@@ -180,7 +182,7 @@ def test_mining_samplers_validate_their_mining_result() -> None:
         build_manifest("anchor_no_disagreement", past, b, seed=0, task_index=3, mining=fake_mining(len(past)))
     with pytest.raises(ValueError, match="anchor_no_disagreement"):
         build_manifest("anchor", past, b, seed=0, task_index=3, mining=fake_mining(len(past), skip=True))
-    with pytest.raises(ValueError, match="unknown"):
+    with pytest.raises(ValueError, match="not registered"):
         build_manifest("bogus", past, b, seed=0, task_index=3)
     with pytest.raises(ValueError, match="need the policy"):
         build_manifest("gss", past, b, seed=0, task_index=3)

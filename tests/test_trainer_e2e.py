@@ -16,6 +16,8 @@ from conftest import TINY_POLICY, make_lowdim_dataset
 from lerobot_anchors.eval.metrics import all_metrics
 from lerobot_anchors.samplers import BufferManifest
 
+pytestmark = pytest.mark.slow  # real policies, envs and subprocesses: minutes on a CPU
+
 BIN = Path(sys.executable).parent
 ENV = {
     **os.environ,
@@ -112,8 +114,12 @@ def test_lerobot_train_continual_anchor_end_to_end(fetch_dataset, tmp_path):
     for png in ("success_matrix.png", "task_curves.png", "delta_histogram.png"):
         assert (cdir / "plots" / png).stat().st_size > 0
 
-    # every task's checkpoint is a normal LeRobot checkpoint that lerobot-eval loads
-    last = out / "checkpoints" / "last" / "pretrained_model"
+    # every task's checkpoint has a stable name, and is a normal LeRobot checkpoint that lerobot-eval loads
+    named = sorted(p.name for p in (out / "checkpoints").glob("task_*"))
+    assert named == ["task_00_push_the_block_to_the_left", "task_01_push_the_block_to_the_right",
+                     "task_02_push_the_block_away_from_the_robot"]
+    assert (out / "checkpoints" / named[1]).resolve() == (out / "checkpoints" / "000012").resolve()
+    last = out / "checkpoints" / named[-1] / "pretrained_model"
     ev = run(
         [
             str(BIN / "lerobot-eval"),
@@ -166,6 +172,35 @@ def test_kill_and_resume_matches_uninterrupted_run(fetch_dataset, tmp_path):
     loss_ref = read(ref / "continual" / "loss_matrix.json")["matrix"]
     loss_out = read(out / "continual" / "loss_matrix.json")["matrix"]
     np.testing.assert_allclose(np.array(loss_out, dtype=float), np.array(loss_ref, dtype=float), rtol=1e-5)
+    assert _weights_digest(out) == _weights_digest(ref)
+
+    # More fault points on a second copy: killed while mining boundary 1 (mined, manifest not written),
+    # then during task 1's evaluation (rollouts done, results not written), then a real SIGTERM in the
+    # middle of task 2 (a safe stop: checkpoint, exit 143), then resumed to the end.
+    out2 = tmp_path / "faults"
+    args2 = [str(BIN / "lerobot-continual-train"), *continual_args(fetch_dataset, out2, extra=extra)]
+    r = run(args2, env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "mining:1"})
+    assert r.returncode == 17 and not (task_dirs(out2)[1] / "buffer_manifest.json").exists(), r.stderr[-3000:]
+    r = run([*args2, "--resume=true"], env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "eval:1"})
+    assert r.returncode == 17, r.stderr[-3000:]
+    assert read(out2 / "continual" / "state.json")["evaluated"] == [True, False, False]
+    r = run([*args2, "--resume=true"], env={**ENV, "LEROBOT_ANCHORS_SIGNAL_AT": "step:14"})
+    assert r.returncode == 143, r.stderr[-3000:]
+    assert "stopped at a safe point (task 2" in r.stderr and "Traceback" not in r.stderr
+    r = run([*args2, "--resume=true"])
+    assert r.returncode == 0, r.stderr[-4000:]
+    c2, m2 = _final_state(out2)
+    assert c2 == c_ref and all(a.equals(b) for a, b in zip(m_ref, m2))
+    assert _weights_digest(out2) == _weights_digest(ref)
+    # ... and a resume that changes a result-affecting flag is refused, naming it.
+    bad = run([*args2, "--resume=true", "--continual.steps_per_task=5"])
+    assert bad.returncode == 2 and "continual.steps_per_task: 6 -> 5" in bad.stderr, bad.stderr[-2000:]
+
+
+def _weights_digest(out: Path) -> str:
+    import hashlib
+
+    return hashlib.sha256((out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").read_bytes()).hexdigest()
 
 
 def test_two_process_ddp_run_has_rank_identical_manifests(fetch_dataset, tmp_path):

@@ -16,44 +16,28 @@ because the user's fix is always "change this flag".
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-# Replay strategies. Kept as plain strings (not a ChoiceRegistry) because the product contract is the
-# flag form ``--continual.sampler=anchor``; sampler-specific knobs live in ``buffer`` and ``miner``.
-SAMPLERS: tuple[str, ...] = (
-    "none",
-    "fixed",
-    "random",
-    "anchor",
-    "random_minus_anchors",
-    "anchor_no_disagreement",
-    "mir",
-    "gss",
-)
-# Samplers that need the Memory Anchor miner (latents + action disagreement) at each task boundary.
-MINING_SAMPLERS: frozenset[str] = frozenset({"anchor", "random_minus_anchors", "anchor_no_disagreement"})
-BUDGET_UNITS: tuple[str, ...] = ("frames", "episodes", "fraction")
+from lerobot_anchors.checks import check_choice, check_int, check_share
+from lerobot_anchors.errors import ContinualConfigError
+from lerobot_anchors.samplers.budget import BUDGET_UNITS, Budget
+
 DISAGREEMENT_THRESHOLDS: tuple[str, ...] = ("heldout", "top_share")
 TASK_CONDITIONINGS: tuple[str, ...] = ("onehot", "language")
 
-
-class ContinualConfigError(ValueError):
-    """A ``--continual.*`` value is invalid. The message names the flag and the allowed values."""
-
-
-def _check_share(flag: str, value: float, *, allow_zero: bool = False) -> None:
-    lo_ok = value >= 0 if allow_zero else value > 0
-    if not (isinstance(value, int | float) and math.isfinite(value) and lo_ok and value <= 1):
-        interval = "[0, 1]" if allow_zero else "(0, 1]"
-        raise ContinualConfigError(f"--{flag}={value!r} is outside {interval}; pass a share such as 0.1.")
-
-
-def _check_choice(flag: str, value: str, allowed: Iterable[str]) -> None:
-    allowed = tuple(allowed)
-    if value not in allowed:
-        raise ContinualConfigError(f"--{flag}={value!r} is not a known value; allowed: {', '.join(allowed)}.")
+__all__ = [
+    "BUDGET_UNITS",
+    "DISAGREEMENT_THRESHOLDS",
+    "BufferConfig",
+    "ContinualConfig",
+    "ContinualConfigError",
+    "ContinualEvalConfig",
+    "MinerConfig",
+    "validate_tasks_against_dataset",
+]
 
 
 @dataclass
@@ -73,21 +57,16 @@ class BufferConfig:
     push_repo_prefix: str | None = None
 
     def validate(self) -> None:
-        _check_choice("continual.buffer.unit", self.unit, BUDGET_UNITS)
-        if not math.isfinite(self.budget) or self.budget < 0:
+        check_choice("continual.buffer.unit", self.unit, BUDGET_UNITS)
+        if isinstance(self.budget, bool) or not isinstance(self.budget, int | float) or not math.isfinite(self.budget):
             raise ContinualConfigError(
-                f"--continual.buffer.budget={self.budget!r} is negative; pass a size >= 0 "
+                f"--continual.buffer.budget={self.budget!r} is not a number; pass a size >= 0 "
                 f"(in --continual.buffer.unit={self.unit})."
             )
-        if self.unit == "fraction" and self.budget > 1:
-            raise ContinualConfigError(
-                f"--continual.buffer.budget={self.budget!r} is a fraction of past data and must be in [0, 1]; "
-                "use --continual.buffer.unit=frames for an absolute size."
-            )
-        if self.unit in ("frames", "episodes") and self.budget != int(self.budget):
-            raise ContinualConfigError(
-                f"--continual.buffer.budget={self.budget!r} must be a whole number of {self.unit}."
-            )
+        try:  # the one definition of a valid budget is Budget's own
+            Budget(self.budget, self.unit)
+        except ValueError as e:
+            raise ContinualConfigError(f"--continual.buffer.budget={self.budget!r}: {e}") from None
         if self.push_to_hub and not self.push_repo_prefix:
             raise ContinualConfigError(
                 "--continual.buffer.push_to_hub=true needs --continual.buffer.push_repo_prefix=<user>/<name>."
@@ -98,16 +77,13 @@ class BufferConfig:
 class MinerConfig:
     """Memory Anchor miner settings (paper §4, Appendix B.1)."""
 
-    # Share of the buffer filled with mined anchors (``anchor``); the rest is RandER.
-    anchor_share: float = 0.2
-    # Share of past frames (the top anchors) excluded before drawing RandER (``random_minus_anchors``).
-    removal_share: float = 0.1
     # Noise level of the noise -> denoise probe, as a fraction of the noise schedule (paper: step 20 of
     # a 100-step schedule = 0.2). Flow-matching policies read it as the flow time t0.
     denoise_level: float = 0.2
-    # ``heldout``: mu + 2 sigma of the disagreement on held-out old-task frames (paper default);
-    # ``top_share``: the top ``disagreement_top_share`` of overlap frames (paper's VLA variant).
-    disagreement_threshold: str = "heldout"
+    # Step 2's rule. ``heldout``: mu + 2 sigma of the disagreement on held-out old-task frames (the
+    # paper's default); ``top_share``: the top ``disagreement_top_share`` of overlap frames (the paper's
+    # VLA setting). Unset: the policy's default (heldout for diffusion, top_share for pi0/pi05/smolvla).
+    disagreement_threshold: str | None = None
     disagreement_top_share: float = 0.1
     # k of the median-kNN score of step 3.
     k: int = 10
@@ -120,15 +96,29 @@ class MinerConfig:
     # Also mine with samplers that do not need it (random, fixed, ...), to report the anchor
     # concentration of their buffers (Appendix B.5) in each task's buffer_stats.json and metrics.json.
     measure_concentration: bool = False
+    # Step-1 nearest-neighbour / step-3 kNN search: auto (exact below a work threshold, IVF above), flat
+    # (always exact) or ivf. The choice, nprobe and the measured recall are in each mining report.
+    index: str = "auto"
+    # IVF: the smallest power-of-two nprobe whose recall@k on a probe sample reaches this.
+    recall_target: float = 0.95
+    # IVF recall counts a neighbour within (1 + recall_rtol) x the true k-th distance; 0 = strict.
+    recall_rtol: float = 0.01
+    # Queries of the IVF recall check.
+    probe_size: int = 128
+    # Memory the miner may use, latents included, in GB; mining refuses to start above it (with the
+    # estimate and the fix). 0 = no check.
+    memory_limit_gb: float = 0.0
+    # Cache old-frame latents per (checkpoint, frame) under <output_dir>/latent_cache, so a resumed run
+    # does not re-encode them.
+    latent_cache: bool = True
 
     def validate(self) -> None:
-        _check_share("continual.miner.anchor_share", self.anchor_share)
-        _check_share("continual.miner.removal_share", self.removal_share)
-        _check_share("continual.miner.denoise_level", self.denoise_level)
-        _check_share("continual.miner.disagreement_top_share", self.disagreement_top_share)
-        _check_choice(
-            "continual.miner.disagreement_threshold", self.disagreement_threshold, DISAGREEMENT_THRESHOLDS
-        )
+        check_share("continual.miner.denoise_level", self.denoise_level)
+        check_share("continual.miner.disagreement_top_share", self.disagreement_top_share)
+        if self.disagreement_threshold is not None:
+            check_choice(
+                "continual.miner.disagreement_threshold", self.disagreement_threshold, DISAGREEMENT_THRESHOLDS
+            )
         for name in ("k", "reference_size", "batch_size"):
             if getattr(self, name) < 1:
                 raise ContinualConfigError(f"--continual.miner.{name}={getattr(self, name)!r} must be >= 1.")
@@ -136,6 +126,13 @@ class MinerConfig:
             raise ContinualConfigError(
                 f"--continual.miner.max_frames={self.max_frames!r} must be >= 0 (0 = no cap)."
             )
+        check_choice("continual.miner.index", self.index, ("auto", "flat", "ivf"))
+        check_share("continual.miner.recall_target", self.recall_target)
+        check_int("continual.miner.probe_size", self.probe_size)
+        for name in ("recall_rtol", "memory_limit_gb"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ContinualConfigError(f"--continual.miner.{name}={value!r} must be a number >= 0.")
 
 
 @dataclass
@@ -159,9 +156,14 @@ class ContinualEvalConfig:
 
 
 @dataclass
-class ContinualConfig:
-    """Everything that makes a LeRobot training run continual."""
+class ContinualBaseConfig:
+    """Everything that makes a LeRobot training run continual (the strategies' option groups are added
+    to it by :func:`_build_continual_config`)."""
 
+    # Replay strategy (registered in lerobot_anchors.samplers.registry): none (no replay), fixed
+    # (FixedER), random (RandER), anchor (AnchorER), random_minus_anchors (removal study),
+    # anchor_no_disagreement (ablation), mir (MIR), gss (GSS-Greedy), or one added by a plugin package.
+    # Its own options are --continual.<sampler>.*.
     sampler: str = "none"
     # Task strings of ``--dataset.repo_id`` (as in its ``meta/tasks.parquet``), trained in this order.
     tasks: list[str] = field(default_factory=list)
@@ -189,12 +191,23 @@ class ContinualConfig:
     in_memory: bool = True
     # Checkpoint every N steps inside a task (0: only at task ends), for mid-task resume.
     save_freq: int = 0
-    # MIR: candidates drawn from the buffer per replay slot; GSS: candidate pool size.
-    mir_candidates: int = 4
-    gss_pool: int = 2000
 
     def validate(self) -> None:
-        _check_choice("continual.sampler", self.sampler, SAMPLERS)
+        from lerobot_anchors.samplers.registry import strategies
+
+        table = strategies()
+        check_choice("continual.sampler", self.sampler, table)
+        for name, cls in table.items():
+            opts = getattr(self, name, None)
+            if name != self.sampler and opts is not None and opts != cls.Options():
+                changed = [
+                    f"--continual.{name}.{f}" for f in cls.option_fields() if getattr(opts, f) != getattr(cls.Options(), f)
+                ]
+                raise ContinualConfigError(
+                    f"{', '.join(changed)} set, but --continual.sampler={self.sampler}; options of a strategy only "
+                    f"apply to it: remove them or pass --continual.sampler={name}."
+                )
+        self.strategy().validate()
         if not self.tasks and not self.datasets:
             raise ContinualConfigError(
                 "--continual.tasks is empty; pass the task strings to train in order, e.g. "
@@ -205,8 +218,8 @@ class ContinualConfig:
             raise ContinualConfigError(
                 f"--continual.tasks lists {dup} more than once; each task appears once."
             )
-        _check_share("continual.replay_share", self.replay_share)
-        _check_share("continual.warmup_share", self.warmup_share, allow_zero=True)
+        check_share("continual.replay_share", self.replay_share)
+        check_share("continual.warmup_share", self.warmup_share, allow_zero=True)
         if self.steps_per_task < 1:
             raise ContinualConfigError(f"--continual.steps_per_task={self.steps_per_task!r} must be >= 1.")
         if self.epochs_per_task is not None and not self.epochs_per_task > 0:
@@ -219,12 +232,12 @@ class ContinualConfig:
             )
         if self.save_freq < 0:
             raise ContinualConfigError(f"--continual.save_freq={self.save_freq!r} must be >= 0.")
-        if self.mir_candidates < 1 or self.gss_pool < 1:
-            raise ContinualConfigError("--continual.mir_candidates and --continual.gss_pool must be >= 1.")
         self.buffer.validate()
         self.miner.validate()
         self.eval.validate()
-        if self.sampler in MINING_SAMPLERS and self.miner.disagreement_threshold == "heldout":
+        if self.needs_miner and not self.strategy().mining_skips_disagreement and (
+            self.miner.disagreement_threshold == "heldout"
+        ):
             if self.heldout_episodes < 1:
                 raise ContinualConfigError(
                     f"--continual.sampler={self.sampler} with --continual.miner.disagreement_threshold=heldout "
@@ -232,13 +245,42 @@ class ContinualConfig:
                     "--continual.miner.disagreement_threshold=top_share."
                 )
 
+    def strategy(self):
+        """The configured :class:`~lerobot_anchors.samplers.strategies.base.ReplayStrategy`, with its options."""
+        from lerobot_anchors.samplers.registry import make_strategy
+
+        return make_strategy(self.sampler, getattr(self, self.sampler, None))
+
     @property
     def uses_replay(self) -> bool:
-        return self.sampler != "none"
+        return self.strategy().replays
 
     @property
     def needs_miner(self) -> bool:
-        return self.sampler in MINING_SAMPLERS
+        return self.strategy().needs_mining
+
+
+def _build_continual_config() -> type:
+    """``ContinualConfig``: the base fields plus ``<name>: <Options>`` for every registered strategy.
+
+    Built at import so that a strategy from another package (entry point) gets its
+    ``--continual.<name>.*`` flags exactly like a built-in one.
+    """
+    from lerobot_anchors.samplers.registry import strategies
+    from lerobot_anchors.samplers.strategies.base import NoOptions
+
+    extra = []
+    for name, cls in strategies().items():
+        if cls.Options is NoOptions or name in {f.name for f in dataclasses.fields(ContinualBaseConfig)}:
+            continue
+        extra.append((name, cls.Options, field(default_factory=cls.Options)))
+    made = dataclasses.make_dataclass("ContinualConfig", extra, bases=(ContinualBaseConfig,))
+    made.__module__ = __name__
+    made.__doc__ = ContinualBaseConfig.__doc__
+    return made
+
+
+ContinualConfig = _build_continual_config()
 
 
 def validate_tasks_against_dataset(tasks: list[str], available: Iterable[str], dataset: str) -> None:

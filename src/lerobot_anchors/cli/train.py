@@ -7,6 +7,9 @@ Works as ``lerobot-continual-train ...``, ``accelerate launch $(which lerobot-co
 
 
 def main() -> None:
+    from lerobot_anchors.cli.errors import take_debug_flag
+
+    take_debug_flag()
     # Importing these registers the ``--policy.type`` / ``--env.type`` choices, which a script that is
     # not ``lerobot-train`` itself would otherwise lack.
     import lerobot.envs  # noqa: F401

@@ -90,6 +90,56 @@ class MultiDatasetIndex:
         return pos, local
 
 
+@dataclass(frozen=True)
+class GlobalFrames:
+    """The one mapping between global frame indices and (dataset, episode, frame in episode).
+
+    Global frame ``g`` of dataset ``p`` is ``index.offsets[p] + local`` (``local`` is that dataset's own
+    ``index`` column); global episode ``e`` of dataset ``p`` is ``episode_offsets[p] + episode_index``.
+    Every module that needs "which episode / which frame of its episode is global frame g" asks this.
+    """
+
+    index: MultiDatasetIndex
+    episode_offsets: np.ndarray
+    episode_starts: tuple[np.ndarray, ...]  # per dataset: dataset_from_index of each episode
+
+    @classmethod
+    def from_metas(cls, metas: Sequence[Any]) -> GlobalFrames:
+        metas = [_as_meta(m) for m in metas]
+        counts = [int(m.total_episodes) for m in metas]
+        starts = tuple(np.asarray(m.episodes["dataset_from_index"], dtype=np.int64) for m in metas)
+        return cls(
+            MultiDatasetIndex.from_metas(metas),
+            np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64),
+            starts,
+        )
+
+    @property
+    def frame_offsets(self) -> np.ndarray:
+        return self.index.offsets[:-1]
+
+    def locate(self, global_index: int | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(dataset position, episode index within that dataset, frame index within the episode)."""
+        g = np.atleast_1d(np.asarray(global_index, dtype=np.int64))
+        pos, local = self.index.to_local(g)
+        episode = np.empty(len(g), dtype=np.int64)
+        frame = np.empty(len(g), dtype=np.int64)
+        for p in np.unique(pos):
+            sel = pos == p
+            starts = self.episode_starts[int(p)]
+            e = np.searchsorted(starts, local[sel], side="right") - 1
+            episode[sel] = e
+            frame[sel] = local[sel] - starts[e]
+        return pos, episode, frame
+
+    def frame_in_episode(self, global_index: int) -> int:
+        return int(self.locate(global_index)[2][0])
+
+    def global_episode(self, dataset_pos: int, episode_index: int | np.ndarray) -> int | np.ndarray:
+        out = self.episode_offsets[dataset_pos] + np.asarray(episode_index, dtype=np.int64)
+        return int(out) if out.ndim == 0 else out
+
+
 # ── Feature compatibility across datasets ──────────────────────────────────────────────────────────
 
 

@@ -384,9 +384,10 @@ def summarize_runs(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, flo
 
 
 def _json_float(x: float) -> float | None:
-    """NaN/inf are not valid JSON; map them to None (null)."""
-    x = float(x)
-    return x if math.isfinite(x) else None
+    """NaN/inf are not valid JSON: None (null), through the package's one JSON-safe conversion."""
+    from lerobot_anchors.utils import to_jsonable
+
+    return to_jsonable(float(x))
 
 
 def all_metrics(

@@ -11,16 +11,27 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from lerobot_anchors.samplers.budget import Budget
+from lerobot_anchors.utils import atomic_write_json
 
-REASONS: frozenset[str] = frozenset({"anchor", "random", "episode", "gss"})
+
+class Reason(StrEnum):
+    """Why a frame is in a buffer (one label per strategy family; export codes them as integers)."""
+
+    ANCHOR = "anchor"  # a mined Memory Anchor
+    RANDOM = "random"  # drawn uniformly (RandER, the fill of AnchorER)
+    EPISODE = "episode"  # part of a whole stored episode (FixedER)
+    GSS = "gss"  # kept by GSS for gradient diversity
+
+
+REASONS: frozenset[str] = frozenset(r.value for r in Reason)
 MANIFEST_VERSION = 1
 
 
@@ -124,20 +135,7 @@ class BufferManifest:
 
         A crash mid-write must never leave a truncated manifest next to a checkpoint that points at it.
         """
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w") as f:
-                json.dump(self.to_dict(), f, allow_nan=False)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
-        return path
+        return atomic_write_json(path, self.to_dict(), indent=None)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> BufferManifest:

@@ -1,253 +1,210 @@
-"""Building a task boundary's replay buffer: samplers, GSS, exported sources, hub pushes, buffer stats.
+"""A task boundary's replay buffer inside a run: the strategy's manifest, exported sources, pushes, stats.
 
-A mixin of :class:`lerobot_anchors.train.loop.ContinualRun`: these methods use the run's sources, task
-frames, policy and config, but are kept apart from the training loop because they are one concept (what
-to replay), and the loop another (how to train on it).
+:func:`build_buffer` is the only entry point: it gives the configured strategy exactly what it declared
+it needs (a mining result, the policy) and returns ``(manifest, mining)``; it never branches on which
+strategy it is.
 """
 
 from __future__ import annotations
 
-import dataclasses
+import hashlib
 import logging
-import time
 
 import numpy as np
 
-from lerobot_anchors.config import ContinualConfigError
-from lerobot_anchors.utils import atomic_write_json, task_seed
+from lerobot_anchors.errors import ContinualConfigError
+from lerobot_anchors.samplers import Budget, BufferManifest, build_boundary
+from lerobot_anchors.samplers.strategies.base import Boundary
+from lerobot_anchors.train.context import RunContext
+from lerobot_anchors.train.state import maybe_crash
+from lerobot_anchors.utils import atomic_write_json
 
 logger = logging.getLogger(__name__)
 
-
-def _empty_past():
-    from lerobot_anchors.samplers import PastData
-
-    z = np.zeros(0, dtype=np.int64)
-    return PastData(z, z, z)
+MANIFEST_FILE = "buffer_manifest.json"
+PUSHED_FILE = "buffer_pushed.json"  # written after a successful hub push
 
 
-class BufferBuilding:
-    """Mixin: the replay manifest of each task, identical on every rank."""
+def manifest_path(ctx: RunContext, n: int):
+    return ctx.task_dir(n) / MANIFEST_FILE
 
-    def build_buffer(self, n: int, previous):
-        """The replay manifest for task n (identical on every rank)."""
-        from lerobot_anchors.samplers import Budget, BufferManifest, build_manifest
 
-        cc = self.cfg.continual
-        path = self.task_dir(n) / "buffer_manifest.json"
-        if path.exists():
-            return BufferManifest.load(path)  # resume: the buffer pi^{n-1} built, not a new one
-        if n == 0 or not cc.uses_replay:
-            manifest = build_manifest(
-                "none",
-                self.past_data(max(n, 1)) if n else _empty_past(),
-                Budget(0, "frames"),
-                seed=self.seed,
-                task_index=n,
-            )
-        elif cc.buffer.source:
-            manifest = self._manifest_from_source(n)
-        else:
-            past = self.past_data(n)
-            mining = None
-            if cc.needs_miner or cc.miner.measure_concentration:
-                mining = self.mine(n, past)
-            if cc.sampler == "gss":
-                manifest = self._build_gss(n, previous)
-            else:
-                manifest = build_manifest(
-                    cc.sampler,
-                    past,
-                    Budget(cc.buffer.budget, cc.buffer.unit),
-                    seed=self.seed,
-                    task_index=n,
-                    # Task 0's buffer is always empty ("none"); FixedER extends only its own manifests.
-                    previous=previous if previous is not None and previous.sampler == cc.sampler else None,
-                    mining=mining if cc.needs_miner else None,
-                    anchor_share=cc.miner.anchor_share,
-                    removal_share=cc.miner.removal_share,
-                    total_tasks=self.n_tasks,
-                )
-            if mining is not None:
-                self._mining = {n: mining}
-                if self.is_main:
-                    self._write_buffer_stats(n, manifest, past, mining)
-        if self.is_main:
-            manifest.save(path)
-            if cc.buffer.push_to_hub and len(manifest) > 0:
-                self._push_buffer(n, manifest)
-        self._record_rank_digest(n, manifest)
-        return manifest
+def load_manifest(ctx: RunContext, n: int) -> BufferManifest | None:
+    path = manifest_path(ctx, n)
+    return BufferManifest.load(path) if path.exists() else None
 
-    def _build_gss(self, n: int, previous):
-        """GSS-Greedy: the frames of task n-1 stream past the previous GSS buffer (see train.baselines)."""
-        from lerobot_anchors.adapters import make_adapter
-        from lerobot_anchors.samplers import Budget, BufferManifest
-        from lerobot_anchors.train.baselines import frame_gradients, gss_greedy
 
-        cc = self.cfg.continual
-        past = self.past_data(n)
-        budget = Budget(cc.buffer.budget, cc.buffer.unit)
-        size = budget.resolve_frames(len(past), past.n_episodes)
-        prev = previous if previous is not None and previous.sampler == "gss" else None
-        kept = np.asarray(prev.indices, dtype=np.int64) if prev is not None else np.zeros(0, np.int64)
-        kept_scores = np.asarray(prev.scores, dtype=float) if prev is not None else np.zeros(0)
-        rng = np.random.default_rng([self.seed, n, 13])
-        stream = rng.permutation(self.frames[self.order[n - 1]].train)[: cc.gss_pool]
-        candidates = np.concatenate([kept, stream])
-        t0 = time.perf_counter()
-        grads = frame_gradients(
-            make_adapter(self.unwrapped),
-            self.unwrapped,
-            self.batch_from_indices,
-            candidates,
-            seed=task_seed(self.seed, n, 14),
+def build_buffer(ctx: RunContext, n: int, previous: BufferManifest | None):
+    """The replay manifest for task ``n`` (identical on every rank) and the mining result behind it.
+
+    A manifest already on disk (a resumed run) is read back, not rebuilt: the buffer pi^{n-1} built.
+    """
+    from lerobot_anchors.samplers.registry import get_strategy
+
+    cc, strategy = ctx.cc, ctx.strategy
+    existing = load_manifest(ctx, n)
+    if existing is not None:
+        if ctx.is_main and cc.buffer.push_to_hub and len(existing) and not _pushed(ctx, n):
+            push_buffer(ctx, n, existing)  # a push that failed (or was killed) is retried on resume
+        return existing, None
+    mining = None
+    if n == 0 or not strategy.replays:
+        manifest = build_boundary(
+            get_strategy("none")(), Boundary(ctx.past_data(n), Budget(0, "frames"), ctx.seed, n)
         )
-        ids, scores = gss_greedy(
-            grads[: len(kept)], kept_scores, grads[len(kept) :], size, seed=task_seed(self.seed, n, 15)
-        )
-        indices = candidates[ids]
-        pos = {int(g): i for i, g in enumerate(past.indices)}
-        sel = np.array([pos[int(g)] for g in indices], dtype=np.int64)
-        logger.info(
-            "GSS buffer at boundary %d: %d frames from %d candidates in %.1f s",
-            n,
-            len(indices),
-            len(candidates),
-            time.perf_counter() - t0,
-        )
-        return BufferManifest(
-            indices=indices,
-            reasons=np.array(["gss"] * len(indices)),
-            scores=scores,
-            episode_ids=past.episode_ids[sel],
-            task_ids=past.task_ids[sel],
-            sampler="gss",
-            seed=self.seed,
+    elif ctx.buffer_source is not None:
+        manifest = manifest_from_source(ctx, n)
+    else:
+        from lerobot_anchors.train.mining import mine
+
+        past = ctx.past_data(n)
+        if strategy.needs_mining or cc.miner.measure_concentration:
+            mining = mine(ctx, n, past, skip_disagreement=strategy.mining_skips_disagreement)
+        boundary = Boundary(
+            past=past,
+            budget=Budget(cc.buffer.budget, cc.buffer.unit),
+            seed=ctx.seed,
             task_index=n,
-            budget=budget,
-            meta={"n_candidates": len(candidates), "n_frames_budget": size},
+            total_tasks=ctx.n_tasks,
+            previous=strategy.own(previous),
+            mining=mining if strategy.needs_mining else None,
+            tools=ctx.policy_tools() if strategy.needs_adapter else None,
         )
+        manifest = build_boundary(strategy, boundary)
+        maybe_crash("mining", n)
+        if mining is not None and ctx.is_main:
+            write_buffer_stats(ctx, n, manifest, past, mining)
+    if ctx.is_main:
+        manifest.save(manifest_path(ctx, n))
+        if cc.buffer.push_to_hub and len(manifest) > 0:
+            push_buffer(ctx, n, manifest)
+    record_rank_digest(ctx, n, manifest)
+    return manifest, mining
 
-    def _write_buffer_stats(self, n: int, manifest, past, mining, sample_counts=None) -> None:
-        """Anchor concentration of the buffer (Appendix B.5) against pi^{n-1}'s own anchors.
 
-        With ``sample_counts`` (MIR), over the 40 percent of the buffer sampled most during training.
-        """
-        from lerobot_anchors.eval.metrics import anchor_concentration
+def write_buffer_stats(ctx: RunContext, n: int, manifest, past, mining, sample_counts=None) -> None:
+    """Anchor concentration of the buffer (Appendix B.5) against pi^{n-1}'s own anchors.
 
-        conc = (
-            anchor_concentration(manifest.indices, past.indices, mining.scores, sample_counts=sample_counts)
-            if len(manifest)
-            else float("nan")
-        )
-        atomic_write_json(
-            self.task_dir(n) / "buffer_stats.json",
-            {
-                "task_index": n,
-                "size": len(manifest),
-                "counts": manifest.counts(),
-                "anchor_concentration": conc,
-            },
-        )
+    With ``sample_counts`` (strategies that select per step, e.g. MIR), over the 40 percent of the buffer
+    replayed most during training.
+    """
+    from lerobot_anchors.eval.metrics import anchor_concentration
 
-    def _record_rank_digest(self, n: int, manifest) -> None:
-        import hashlib
+    conc = (
+        anchor_concentration(manifest.indices, past.indices, mining.scores, sample_counts=sample_counts)
+        if len(manifest)
+        else float("nan")
+    )
+    atomic_write_json(
+        ctx.task_dir(n) / "buffer_stats.json",
+        {"task_index": n, "size": len(manifest), "counts": manifest.counts(), "anchor_concentration": conc},
+    )
 
-        digest = hashlib.sha256(np.asarray(manifest.indices, dtype=np.int64).tobytes()).hexdigest()
-        atomic_write_json(
-            self.task_dir(n) / "ranks" / f"rank{self.accelerator.process_index}.json",
-            {"rank": self.accelerator.process_index, "n": len(manifest), "sha256": digest},
-        )
 
-    def _source_offsets(self, loaded) -> list[int]:
-        """Where each of the buffer's source datasets starts in this run's global index space."""
-        by_repo = {s.repo_id: s.frame_offset for s in self.sources}
-        offsets = []
-        for src in loaded.provenance.get("sources", []):
-            if src.get("repo_id") not in by_repo:
-                raise ContinualConfigError(
-                    f"--continual.buffer.source={self.cfg.continual.buffer.source} was exported from dataset "
-                    f"'{src.get('repo_id')}', which this run does not train on ({sorted(by_repo)}); pass that "
-                    "dataset with --dataset.repo_id or --continual.datasets."
-                )
-            offsets.append(by_repo[src["repo_id"]])
-        return offsets or [0]
+def record_rank_digest(ctx: RunContext, n: int, manifest) -> None:
+    digest = hashlib.sha256(np.asarray(manifest.indices, dtype=np.int64).tobytes()).hexdigest()
+    rank = ctx.accelerator.process_index
+    atomic_write_json(
+        ctx.task_dir(n) / "ranks" / f"rank{rank}.json", {"rank": rank, "n": len(manifest), "sha256": digest}
+    )
 
-    def _manifest_from_source(self, n: int):
-        """Replay exactly the frames of an exported buffer (those of them that are past at task n)."""
-        from lerobot_anchors.data.export import load_buffer
-        from lerobot_anchors.samplers import Budget, BufferManifest
 
-        source = self.cfg.continual.buffer.source
-        if not hasattr(self, "_loaded_buffer"):
-            self._loaded_buffer = load_buffer(source)
-        loaded = self._loaded_buffer
-        indices = np.asarray(loaded.global_indices(self._source_offsets(loaded)), dtype=np.int64)
-        every_train = np.concatenate([self.frames[t].train for t in self.order])
-        unknown = indices[~np.isin(indices, every_train)]
-        if len(unknown):
+def _source_offsets(ctx: RunContext, loaded) -> list[int]:
+    """Where each of the buffer's source datasets starts in this run's global index space."""
+    by_repo = {s.repo_id: s.frame_offset for s in ctx.sources}
+    offsets = []
+    for src in loaded.provenance.get("sources", []):
+        if src.get("repo_id") not in by_repo:
             raise ContinualConfigError(
-                f"--continual.buffer.source={source}: {len(unknown)} of its frames are not training frames of "
-                f"this run (e.g. {unknown[:5].tolist()}); use a buffer exported from a run on the same dataset "
-                "with the same --continual.heldout_episodes and policy windows."
+                f"--continual.buffer.source={ctx.cc.buffer.source} was exported from dataset "
+                f"'{src.get('repo_id')}', which this run does not train on ({sorted(by_repo)}); pass that "
+                "dataset with --dataset.repo_id or --continual.datasets."
             )
-        past = self.past_data(n)
-        pos = {int(g): i for i, g in enumerate(past.indices)}
-        keep = np.array([int(g) in pos for g in indices], dtype=bool)
-        if not keep.all():
-            logger.info(
-                "task %d: %d of the source buffer's %d frames are not past frames yet; replaying the rest",
-                n,
-                int((~keep).sum()),
-                len(indices),
-            )
-        sel = np.array([pos[int(g)] for g in indices[keep]], dtype=np.int64)
-        return BufferManifest(
-            indices=indices[keep],
-            reasons=np.asarray(loaded.reasons)[keep],
-            scores=np.asarray(loaded.scores, dtype=float)[keep],
-            episode_ids=past.episode_ids[sel],
-            task_ids=past.task_ids[sel],
-            sampler=f"source:{source}",
-            seed=self.seed,
-            task_index=n,
-            budget=Budget(int(keep.sum()), "frames"),
+        offsets.append(by_repo[src["repo_id"]])
+    return offsets or [0]
+
+
+def manifest_from_source(ctx: RunContext, n: int) -> BufferManifest:
+    """Replay exactly the frames of an exported buffer (those of them that are past at task n)."""
+    source, loaded = ctx.cc.buffer.source, ctx.buffer_source
+    indices = np.asarray(loaded.global_indices(_source_offsets(ctx, loaded)), dtype=np.int64)
+    every_train = np.concatenate([ctx.frames[t].train for t in ctx.order])
+    unknown = indices[~np.isin(indices, every_train)]
+    if len(unknown):
+        raise ContinualConfigError(
+            f"--continual.buffer.source={source}: {len(unknown)} of its frames are not training frames of "
+            f"this run (e.g. {unknown[:5].tolist()}); use a buffer exported from a run on the same dataset "
+            "with the same --continual.heldout_episodes and policy windows."
         )
+    past = ctx.past_data(n)
+    keep = past.contains(indices)
+    if not keep.all():
+        logger.info(
+            "task %d: %d of the source buffer's %d frames are not past frames yet; replaying the rest",
+            n,
+            int((~keep).sum()),
+            len(indices),
+        )
+    sel = past.positions_of(indices[keep])
+    return BufferManifest(
+        indices=indices[keep],
+        reasons=np.asarray(loaded.reasons)[keep],
+        scores=np.asarray(loaded.scores, dtype=float)[keep],
+        episode_ids=past.episode_ids[sel],
+        task_ids=past.task_ids[sel],
+        sampler=f"source:{source}",
+        seed=ctx.seed,
+        task_index=n,
+        budget=Budget(int(keep.sum()), "frames"),
+    )
 
-    def _push_buffer(self, n: int, manifest) -> None:
-        from lerobot.datasets.factory import resolve_delta_timestamps
 
-        from lerobot_anchors.data.export import export_buffer, push_buffer
+def provenance(ctx: RunContext, n: int) -> dict:
+    """What an exported buffer says about where it came from: repo ids, revisions and content hashes
+    (safe to publish); local paths go to the export's local-only file."""
+    import dataclasses
 
-        cc = self.cfg.continual
-        repo_id = f"{cc.buffer.push_repo_prefix}_task{n:02d}"
-        root = self.task_dir(n) / "buffer_dataset"
-        if not (root / "meta" / "info.json").exists():
-            export_buffer(
-                self.lerobot_datasets,
-                manifest=manifest,
-                delta_timestamps=resolve_delta_timestamps(self.cfg.policy, self.sources[0].meta),
-                offsets=[s.frame_offset for s in self.sources],
-                repo_id=repo_id,
-                root=root,
-                provenance=self._provenance(n),
-            )
-        push_buffer(root, repo_id)
+    import lerobot_anchors
+    from lerobot_anchors.data.export import make_provenance
 
-    def _provenance(self, n: int) -> dict:
-        import lerobot_anchors
+    cc = ctx.cc
+    return make_provenance(
+        [(s.repo_id, s.root, s.revision) for s in ctx.sources],
+        task_index=n,
+        task=ctx.order[n],
+        sampler=cc.sampler,
+        seed=ctx.seed,
+        budget=dataclasses.asdict(cc.buffer),
+        miner=dataclasses.asdict(cc.miner),
+        checkpoint=ctx.out / "checkpoints" / "last",
+        local={"run_dir": str(ctx.out)},
+        strategy_options=dataclasses.asdict(ctx.strategy.options),
+        plugin_version=lerobot_anchors.__version__,
+    )
 
-        return {
-            "sources": [
-                {"repo_id": s.repo_id, "root": str(s.root) if s.root else None} for s in self.sources
-            ],
-            "task_index": n,
-            "task": self.order[n],
-            "sampler": self.cfg.continual.sampler,
-            "seed": self.seed,
-            "budget": dataclasses.asdict(self.cfg.continual.buffer),
-            "miner": dataclasses.asdict(self.cfg.continual.miner),
-            "policy_checkpoint": str(self.out / "checkpoints" / "last"),
-            "plugin_version": lerobot_anchors.__version__,
-        }
+
+def push_buffer(ctx: RunContext, n: int, manifest) -> None:
+    from lerobot.datasets.factory import resolve_delta_timestamps
+
+    from lerobot_anchors.data.export import export_buffer
+    from lerobot_anchors.data.export import push_buffer as _push
+
+    cc = ctx.cc
+    repo_id = f"{cc.buffer.push_repo_prefix}_task{n:02d}"
+    root = ctx.task_dir(n) / "buffer_dataset"
+    if not (root / "meta" / "info.json").exists():
+        export_buffer(
+            ctx.lerobot_datasets,
+            manifest=manifest,
+            delta_timestamps=resolve_delta_timestamps(ctx.cfg.policy, ctx.sources[0].meta),
+            offsets=[s.frame_offset for s in ctx.sources],
+            repo_id=repo_id,
+            root=root,
+            provenance=provenance(ctx, n),
+        )
+    _push(root, repo_id)
+    atomic_write_json(ctx.task_dir(n) / PUSHED_FILE, {"repo_id": repo_id})
+
+
+def _pushed(ctx: RunContext, n: int) -> bool:
+    return (ctx.task_dir(n) / PUSHED_FILE).exists()

@@ -1,0 +1,232 @@
+"""The run context: everything a continual run is made of, built once and passed explicitly.
+
+Buffer building, mining, the step loop and results writing are plain functions of a :class:`RunContext`
+(and the run's :class:`~lerobot_anchors.train.state.RunState`); none of them keeps state of its own, so
+what a function reads and writes is visible in its signature.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lerobot_anchors.data.tasks import GlobalFrames
+from lerobot_anchors.samplers.strategies.base import PolicyTools, ReplayStrategy
+from lerobot_anchors.train.sources import Source, TaskFrames, build_task_frames, load_sources, resolve_tasks
+from lerobot_anchors.utils import slugify
+
+logger = logging.getLogger(__name__)
+
+CONTINUAL_DIR = "continual"
+
+
+@dataclasses.dataclass
+class RunContext:
+    """A continual run's configuration, data, policy and output locations (built by :func:`build_context`)."""
+
+    cfg: Any  # ContinualTrainPipelineConfig, validated
+    strategy: ReplayStrategy
+    order: list[str]
+    sources: list[Source]
+    global_frames: GlobalFrames
+    frames: dict[str, TaskFrames]
+    steps_per_task: int
+    seed: int
+    out: Path
+    accelerator: Any
+    show_progress: bool
+    env_tasks: dict | None = None
+    lerobot_datasets: list = dataclasses.field(default_factory=list)
+    data: Any = None  # ConcatWindowDataset (in memory) or torch ConcatDataset of LeRobotDatasets
+    policy: Any = None  # prepared by accelerate
+    preprocessor: Any = None
+    postprocessor: Any = None
+    tracker: Any = None  # experiment logger (wandb / trackio through compat), main process only
+    buffer_source: Any = None  # a loaded --continual.buffer.source export, when given
+    stop: Any = None  # a train.state.SafeStop while the run is driven, else None
+
+    # -- derived ------------------------------------------------------------------------------------
+
+    @property
+    def cc(self):
+        return self.cfg.continual
+
+    @property
+    def n_tasks(self) -> int:
+        return len(self.order)
+
+    @property
+    def cdir(self) -> Path:
+        return self.out / CONTINUAL_DIR
+
+    @property
+    def is_main(self) -> bool:
+        return self.accelerator.is_main_process
+
+    @property
+    def unwrapped(self):
+        return self.accelerator.unwrap_model(self.policy)
+
+    def task_dir(self, n: int) -> Path:
+        return self.cdir / "tasks" / f"{n:02d}_{slugify(self.order[n])}"
+
+    def batch_from_indices(self, indices) -> dict:
+        """The LeRobot-preprocessed batch of these global frames (windows, padding masks, normalisation)."""
+        from lerobot_anchors.adapters.encode import uint8_images_to_float
+
+        data = self.data
+        if hasattr(data, "get_batch"):  # in-memory windows: one vectorised gather
+            batch = data.get_batch(list(indices))
+        else:
+            batch = torch.utils.data.default_collate([data[int(i)] for i in indices])
+        return self.preprocessor(uint8_images_to_float(batch))
+
+    def past_data(self, n: int):
+        """Every training frame of tasks ``0 .. n-1``, as the strategies see the past at boundary ``n``."""
+        from lerobot_anchors.samplers import PastData
+
+        if n == 0:
+            return PastData.empty()
+        idx, eps, tids = [], [], []
+        for j in range(n):
+            f = self.frames[self.order[j]]
+            idx.append(f.train)
+            eps.append(f.episodes)
+            tids.append(np.full(len(f.train), j))
+        return PastData(np.concatenate(idx), np.concatenate(eps), np.concatenate(tids))
+
+    def policy_tools(self) -> PolicyTools:
+        from lerobot_anchors.adapters import make_adapter
+
+        return PolicyTools(make_adapter(self.unwrapped), self.unwrapped, self.batch_from_indices)
+
+
+def _resolve_steps(cfg, frames: dict[str, TaskFrames], world: int) -> int:
+    cc = cfg.continual
+    if cc.epochs_per_task is None:
+        return cc.steps_per_task
+    # Same number of updates for every task: the mean task size sets the epoch length.
+    mean_frames = np.mean([len(f.train_all) for f in frames.values()])
+    per_step = cfg.batch_size * world * (1 - cc.replay_share)
+    return max(1, math.ceil(cc.epochs_per_task * mean_frames / max(per_step, 1)))
+
+
+def build_context(cfg, accelerator=None) -> RunContext:
+    """Read the metadata, check tasks against data and env, build datasets and the policy.
+
+    ``cfg`` must already be resolved (:func:`lerobot_anchors.train.entry.prepare_config`). Metadata
+    checks come first, so a wrong task or env fails before any frame or weight is loaded.
+    """
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.policies import make_policy, make_pre_post_processors
+    from lerobot.utils.random_utils import set_seed
+    from lerobot.utils.utils import init_logging
+
+    from lerobot_anchors import compat
+
+    cc = cfg.continual
+    sources, global_frames = load_sources(cfg)
+    from lerobot_anchors.stock_fields import check_stock_fields
+
+    check_stock_fields(cfg, camera_keys=sources[0].meta.camera_keys)  # the rules that depend on the data
+    order, where = resolve_tasks(cfg, sources)
+    accelerator = accelerator or compat.make_accelerator(cfg)
+    init_logging(accelerator=accelerator)
+    is_main = accelerator.is_main_process
+    drop_last = getattr(cfg.policy, "drop_n_last_frames", 0) or 0
+    frames = build_task_frames(order, where, sources, cc.heldout_episodes, drop_last)
+    steps_per_task = _resolve_steps(cfg, frames, accelerator.num_processes)
+    cfg.steps = steps_per_task * len(order)  # what LeRobot's checkpoint names and train_config record
+
+    ctx = RunContext(
+        cfg=cfg,
+        strategy=cc.strategy(),
+        order=order,
+        sources=sources,
+        global_frames=global_frames,
+        frames=frames,
+        steps_per_task=steps_per_task,
+        seed=cfg.seed if cfg.seed is not None else 0,
+        out=Path(cfg.output_dir),
+        accelerator=accelerator,
+        # Bars on an interactive terminal only: in log files (studies) they drown the log lines.
+        show_progress=is_main and sys.stderr.isatty() and os.environ.get("TQDM_DISABLE") != "1",
+    )
+    from lerobot_anchors.train.preflight import preflight
+
+    preflight(ctx)  # budgets at every boundary, flags that would have no effect
+    # Env task mapping: a mismatch must fail before any training.
+    if cc.eval.enable and is_main:
+        from lerobot_anchors.eval.rollout import discover_env_tasks, match_tasks_to_env
+
+        ctx.env_tasks = match_tasks_to_env(order, discover_env_tasks(cfg.env), cfg.env.type)
+    if cc.buffer.source:
+        from lerobot_anchors.data.export import load_buffer
+
+        ctx.buffer_source = load_buffer(cc.buffer.source)
+
+    meta0 = sources[0].meta
+    delta_ts = resolve_delta_timestamps(cfg.policy, meta0)
+    ctx.lerobot_datasets = [
+        LeRobotDataset(
+            s.repo_id,
+            root=s.root,
+            delta_timestamps=delta_ts,
+            revision=cfg.dataset.revision,
+            video_backend=cfg.dataset.video_backend or "pyav",
+            tolerance_s=cfg.tolerance_s,
+        )
+        for s in sources
+    ]
+    from lerobot_anchors.data.finite import check_finite
+
+    for s, ds in zip(sources, ctx.lerobot_datasets):
+        check_finite(ds, s.repo_id)  # before any weight is built: NaN data is refused with its place
+    if cc.in_memory:
+        from lerobot_anchors.data.windows import ConcatWindowDataset
+
+        ctx.data = ConcatWindowDataset(ctx.lerobot_datasets)
+    else:
+        ctx.data = torch.utils.data.ConcatDataset(ctx.lerobot_datasets)
+
+    stats = meta0.stats
+    if len(sources) > 1:
+        from lerobot.datasets.compute_stats import aggregate_stats
+
+        stats = aggregate_stats([s.meta.stats for s in sources])
+    set_seed(ctx.seed, accelerator=accelerator)  # the initial weights, as in lerobot-train
+    policy = make_policy(cfg=cfg.policy, ds_meta=meta0, rename_map=cfg.rename_map)
+    ctx.preprocessor, ctx.postprocessor = make_pre_post_processors(policy_cfg=cfg.policy, dataset_stats=stats)
+    accelerator.wait_for_everyone()
+    ctx.policy = accelerator.prepare(policy)
+    check_mining_memory(ctx)
+    if is_main:
+        ctx.tracker = compat.make_experiment_logger(cfg)
+    return ctx
+
+
+def check_mining_memory(ctx: RunContext) -> None:
+    """With ``--continual.miner.memory_limit_gb``, every boundary's latents must fit: checked now, from the
+    frame counts and the policy's latent size, not when the boundary is reached hours later."""
+    from lerobot_anchors.adapters import make_adapter
+    from lerobot_anchors.anchors.memory import check_memory_limit
+
+    mc = ctx.cc.miner
+    if not mc.memory_limit_gb or not (ctx.strategy.needs_mining or mc.measure_concentration):
+        return
+    dim = make_adapter(ctx.unwrapped).latent_dim
+    for n in range(1, ctx.n_tasks):
+        n_new = len(ctx.frames[ctx.order[n]].train)
+        n_new = min(n_new, mc.max_frames) if mc.max_frames else n_new
+        check_memory_limit(
+            len(ctx.past_data(n)), n_new, dim, mc.memory_limit_gb, reference_size=mc.reference_size, k=mc.k
+        )

@@ -1,0 +1,346 @@
+"""Run progress and resume: what has been finished, and where an interrupted run picks up.
+
+Progress lives in ``<output_dir>/continual/state.json`` (atomic writes) and in each checkpoint's
+``training_state/continual_state.json``. Finished tasks and finished evaluations are never redone; a
+task interrupted mid-way restarts from its last checkpoint with the same buffer (read back from its
+manifest), the same batch sequence (a pure function of (seed, task, batch)) and the RNG state LeRobot
+saved with the checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_anchors.errors import ContinualConfigError, RunStateError
+from lerobot_anchors.utils import atomic_write_json, read_json
+
+logger = logging.getLogger(__name__)
+
+STATE_FILE = "state.json"
+CKPT_STATE_FILE = "continual_state.json"
+# Fault-injection hooks for the tests. ``LEROBOT_ANCHORS_CRASH_AT=<point>`` kills the process (os._exit,
+# no cleanup, like a power cut) at that point; ``LEROBOT_ANCHORS_SIGNAL_AT=<point>`` sends the process a
+# real SIGTERM there. Points: ``step:<global step>`` (after that step's checkpoint, if any),
+# ``mining:<n>`` (boundary n mined, manifest not yet written), ``task_end:<n>`` (task n's checkpoint
+# written, not yet evaluated), ``eval:<n>`` (rollouts done, results not yet written), ``eval_end:<n>``.
+CRASH_ENV = "LEROBOT_ANCHORS_CRASH_AT"
+SIGNAL_ENV = "LEROBOT_ANCHORS_SIGNAL_AT"
+
+
+def maybe_crash(kind: str, value: int) -> None:
+    point = f"{kind}:{value}"
+    if os.environ.get(CRASH_ENV, "") == point:
+        logger.warning("%s=%s: simulating a crash", CRASH_ENV, point)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(17)
+    if os.environ.get(SIGNAL_ENV, "") == point:
+        import signal
+
+        logger.warning("%s=%s: sending SIGTERM to this process", SIGNAL_ENV, point)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+@dataclasses.dataclass
+class RunState:
+    """What has been finished. Written atomically after every finished piece of work."""
+
+    tasks: list[str]
+    trained: list[bool]
+    evaluated: list[bool]
+    success: list[list[float | None]]
+    loss: list[list[float | None]]
+    global_step: int = 0
+
+    @classmethod
+    def fresh(cls, tasks: list[str]) -> RunState:
+        n = len(tasks)
+        return cls(
+            tasks=list(tasks),
+            trained=[False] * n,
+            evaluated=[False] * n,
+            success=[[None] * n for _ in range(n)],
+            loss=[[None] * n for _ in range(n)],
+        )
+
+    def save(self, path: Path) -> None:
+        atomic_write_json(path, dataclasses.asdict(self))
+
+    @classmethod
+    def load(cls, path: Path) -> RunState:
+        data = read_run_json(path, "the run's progress state")
+        try:
+            return cls(**data)
+        except TypeError as e:
+            raise RunStateError(
+                f"{path} is not a continual run state ({e}); restore it from a backup or start the run again "
+                "in a new --output_dir."
+            ) from None
+
+    def matrix(self, which: str) -> np.ndarray:
+        rows = {"success": self.success, "loss": self.loss}[which]
+        return np.array([[np.nan if v is None else v for v in row] for row in rows], dtype=float)
+
+
+@dataclasses.dataclass(frozen=True)
+class ResumePoint:
+    """The checkpoint a resumed run loads, the task it belongs to and the step within that task."""
+
+    checkpoint: Path | None = None
+    task: int | None = None
+    step_in_task: int = 0
+    replay_counts: dict[int, int] = dataclasses.field(default_factory=dict)
+
+
+def read_run_json(path: Path, what: str):
+    """A JSON file of the run, or a one-line :class:`RunStateError` naming it and what to do."""
+    try:
+        return read_json(path)
+    except FileNotFoundError:
+        raise RunStateError(f"{what} {path} is missing; the run cannot be resumed from it.") from None
+    except (OSError, ValueError) as e:
+        raise RunStateError(
+            f"{what} {path} is unreadable or corrupted ({type(e).__name__}: {e}); restore it, or delete the "
+            "newest checkpoint folder it belongs to so the run resumes from the one before."
+        ) from None
+
+
+def _complete_checkpoint(ckpt: Path) -> dict | None:
+    """The continual state of a checkpoint folder, or None when it is incomplete (killed mid-write)."""
+    needed = [ckpt / "pretrained_model" / "model.safetensors", ckpt / "training_state" / CKPT_STATE_FILE]
+    if not all(p.is_file() for p in needed):
+        return None
+    try:
+        info = read_json(ckpt / "training_state" / CKPT_STATE_FILE)
+        int(info["task_index"]), int(info["step_in_task"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return info
+
+
+def newest_checkpoint(out: Path) -> Path | None:
+    """The newest complete step checkpoint under ``out/checkpoints`` (by global step)."""
+    root = out / "checkpoints"
+    if not root.is_dir():
+        return None
+    best, best_step = None, -1
+    for d in root.iterdir():
+        if not d.name.isdigit() or d.is_symlink() or not d.is_dir():
+            continue
+        info = _complete_checkpoint(d)
+        if info is not None and int(d.name) > best_step:
+            best, best_step = d, int(d.name)
+    return best
+
+
+def relink_last(ckpt: Path, name: str = "last") -> None:
+    """Point ``checkpoints/<name>`` (``last``) at ``ckpt`` atomically (a new link renamed over the old one)."""
+    last = ckpt.parent / name
+    tmp = ckpt.parent / f".{name}.{os.getpid()}.tmp"
+    tmp.unlink(missing_ok=True)
+    tmp.symlink_to(ckpt.name)
+    os.replace(tmp, last)
+
+
+def recover_last_checkpoint(out: Path) -> Path | None:
+    """Make sure ``checkpoints/last`` points at a complete checkpoint before a resume.
+
+    A missing or broken ``last`` (deleted, dangling, or pointing at a checkpoint killed mid-write) falls
+    back to the newest complete checkpoint. Returns the checkpoint ``last`` now points at, or None when
+    the run has none. Never lets a run whose state says a task is trained restart from fresh weights.
+    """
+    last = out / "checkpoints" / "last"
+    if last.exists() and _complete_checkpoint(last) is not None:
+        return last.resolve()
+    newest = newest_checkpoint(out)
+    state_file = out / "continual" / STATE_FILE
+    if newest is None:
+        if state_file.exists() and any(RunState.load(state_file).trained):
+            raise RunStateError(
+                f"--resume: {state_file} says tasks were trained, but {out / 'checkpoints'} holds no complete "
+                "checkpoint to resume their weights from; restore the checkpoints or start again in a new "
+                "--output_dir."
+            )
+        return None
+    logger.warning(
+        "checkpoints/last is %s; resuming from the newest complete checkpoint %s",
+        "broken" if last.is_symlink() or last.exists() else "missing",
+        newest.name,
+    )
+    relink_last(newest)
+    return newest
+
+
+def find_resume_point(out: Path, resume: bool) -> ResumePoint:
+    last = out / "checkpoints" / "last"
+    if not resume or not last.exists():
+        return ResumePoint()
+    info = read_run_json(last / "training_state" / CKPT_STATE_FILE, "the checkpoint's continual state")
+    counts = {int(k): int(v) for k, v in info.get("replay_counts", [])}
+    return ResumePoint(last.resolve(), int(info["task_index"]), int(info["step_in_task"]), counts)
+
+
+# ----------------------------------------------------------------------------------------------------
+# What a resume may change
+# ----------------------------------------------------------------------------------------------------
+
+#: Config fields a resumed run may change: they do not change what is trained or measured. Everything
+#: else must equal the run's stored config (docs/reliability.md lists both).
+RESUME_SAFE_FIELDS: tuple[str, ...] = (
+    "resume",
+    "config_path",
+    "checkpoint_path",
+    "output_dir",
+    "policy.pretrained_path",
+    "policy.input_features",  # filled in from the dataset's features (compared through the dataset fields)
+    "policy.output_features",
+    "policy.push_to_hub",
+    "policy.repo_id",
+    "log_freq",
+    "save_freq",
+    "save_checkpoint",
+    "num_workers",
+    "job_name",
+    "wandb",
+    "trackio",
+    "steps",  # derived from continual.steps_per_task x tasks
+    "continual.save_freq",
+    "continual.eval.batch_size",
+    "continual.miner.batch_size",  # encoding is seeded per frame: batch size does not change latents
+    "continual.buffer.push_to_hub",
+    "continual.buffer.push_repo_prefix",
+)
+
+
+def _flatten(d, prefix: str = "") -> dict[str, object]:
+    out: dict[str, object] = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            key = f"{prefix}.{k}" if prefix else str(k)
+            if isinstance(v, dict) and v:
+                out.update(_flatten(v, key))
+            else:
+                out[key] = v
+    return out
+
+
+def _is_safe(field: str) -> bool:
+    return any(field == s or field.startswith(s + ".") for s in RESUME_SAFE_FIELDS)
+
+
+def config_differences(saved: dict, current: dict) -> list[tuple[str, object, object]]:
+    """(field, stored value, new value) for every result-affecting field that differs."""
+    a, b = _flatten(saved), _flatten(current)
+    diffs = []
+    for key in sorted(set(a) | set(b)):
+        if _is_safe(key):
+            continue
+        old, new = a.get(key, "<absent>"), b.get(key, "<absent>")
+        if old != new:
+            diffs.append((key, old, new))
+    return diffs
+
+
+def check_resume_config(out: Path, current: dict) -> None:
+    """Refuse a resume whose config differs from the stored one in any field that changes results."""
+    from lerobot_anchors.utils import to_jsonable
+
+    stored_path = out / "continual" / "config.json"
+    if not stored_path.exists():
+        if not (out / "continual").is_dir() and not (out / "checkpoints").exists():
+            raise ContinualConfigError(
+                f"--resume=true, but --output_dir={out} holds no continual run to resume; drop --resume to "
+                "start one, or point --output_dir at the run's directory."
+            )
+        return  # killed before its config was written: nothing to compare against
+    stored = read_run_json(stored_path, "the run's stored config")
+    diffs = config_differences(stored, to_jsonable(current))
+    if diffs:
+        lines = "; ".join(f"{k}: {old!r} -> {new!r}" for k, old, new in diffs[:20])
+        more = f" (and {len(diffs) - 20} more)" if len(diffs) > 20 else ""
+        raise ContinualConfigError(
+            f"--resume: this command changes {len(diffs)} setting(s) of the run in {out} that change its "
+            f"results: {lines}{more}. Resume with the original flags, or start a new run in another "
+            "--output_dir."
+        )
+
+
+def checkpoint_state(n: int, task: str, step_in_task: int, steps_per_task: int, global_step: int, counts) -> dict:
+    """What each checkpoint records of the continual run (``training_state/continual_state.json``)."""
+    return {
+        "task_index": n,
+        "task": task,
+        "step_in_task": step_in_task,
+        "replay_counts": sorted(counts.items()),
+        "steps_per_task": steps_per_task,
+        "global_step": global_step,
+    }
+
+
+# ----------------------------------------------------------------------------------------------------
+# Stopping at a safe point
+# ----------------------------------------------------------------------------------------------------
+
+
+class StopRequested(KeyboardInterrupt):
+    """SIGTERM / SIGINT reached a safe point: a checkpoint was written; ``--resume=true`` continues."""
+
+    def __init__(self, signum: int, where: str) -> None:
+        super().__init__(where)
+        self.signum = signum
+        self.where = where
+
+
+class SafeStop:
+    """Turn the first SIGTERM / SIGINT into a request that the step loop honours after the current step
+    (saving a step-exact checkpoint first); a second signal interrupts at once.
+
+    Only the main thread can install handlers; elsewhere (e.g. tests calling the trainer from a worker)
+    this is a no-op and the default behaviour stays.
+    """
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> SafeStop:
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        for sig, handler in self._old.items():
+            signal.signal(sig, handler)
+
+    def _handle(self, signum, frame) -> None:
+        import signal
+
+        if self.signum is not None:  # second signal: stop now
+            raise KeyboardInterrupt
+        self.signum = signum
+        logger.warning(
+            "%s received: stopping after the current step with a checkpoint (send it again to stop now)",
+            signal.Signals(signum).name,
+        )
+
+    def requested(self, accelerator=None) -> bool:
+        """Whether any rank was asked to stop (all ranks agree, so they stop at the same step)."""
+        flag = self.signum is not None
+        if accelerator is not None and accelerator.num_processes > 1:
+            import torch
+
+            t = torch.tensor([1.0 if flag else 0.0], device=accelerator.device)
+            flag = bool(accelerator.reduce(t, reduction="sum").item() > 0)
+        return flag
