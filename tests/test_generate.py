@@ -147,12 +147,27 @@ def test_train_one_step_and_eval_in_lerobot(generated):
     env_pre, env_post = make_env_pre_post_processors(env_cfg, cfg)
     seen_tasks: list[str] = []
 
-    def recording_pre(obs):  # instrumentation only: the real pipeline does the work
-        seen_tasks.extend(obs["task"])
-        return pre(obs)
+    class RecordingPre:
+        """Instrumentation only: the real pipeline does the work (and LeRobot 0.7 calls its ``reset()``)."""
 
-    info = eval_policy_all(
-        envs, policy, env_pre, env_post, recording_pre, post, n_episodes=2, start_seed=100_000
+        def __call__(self, obs):
+            seen_tasks.extend(obs["task"])
+            return pre(obs)
+
+        def __getattr__(self, name):
+            return getattr(pre, name)
+
+    recording_pre = RecordingPre()
+
+    info = eval_policy_all(  # by keyword: LeRobot 0.7 changed the positional order
+        envs=envs,
+        policy=policy,
+        env_preprocessor=env_pre,
+        env_postprocessor=env_post,
+        preprocessor=recording_pre,
+        postprocessor=post,
+        n_episodes=2,
+        start_seed=100_000,
     )
     from lerobot_anchors import compat
 
