@@ -53,5 +53,5 @@ def check_boundaries(ctx) -> None:
 
 
 def preflight(ctx) -> None:
-    check_flags_apply(ctx.cc)
+    """The checks that need the task frames (the flag-only ones ran in ``entry.prepare_config``)."""
     check_boundaries(ctx)
