@@ -15,7 +15,7 @@ import os
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +44,13 @@ CPU_POLICY: list[str] = [
     "--policy.diffusion_step_embed_dim=64",
     "--policy.noise_scheduler_type=DDIM",
     "--policy.num_inference_steps=10",
+]
+# The studies' CPU policy: the competent configuration (docs/results/competence_fetch_goals.md): the same
+# U-Net at a third of the width (~1.2 M parameters); with enough steps per task it reaches the experts'
+# success where the wider one trained 600 steps reached 0.25-0.55.
+STUDY_CPU_POLICY: list[str] = [
+    *(f for f in CPU_POLICY if not f.startswith("--policy.down_dims=")),
+    "--policy.down_dims=[32,64,128]",
 ]
 # The same, at GPU scale (the paper's U-Net width); pass --scale=gpu to the studies.
 GPU_POLICY: list[str] = [
@@ -79,12 +86,59 @@ class Job:
         except (OSError, ValueError):
             return False
 
+    @property
+    def lock_path(self) -> Path:
+        return self.out_dir.with_name(f".{self.out_dir.name}.lock")
+
+    def try_lock(self) -> bool:
+        """Claim this job for this process (atomic create of a lock file holding our pid).
+
+        Two study invocations side by side never train the same run: the second sees the lock. A lock
+        whose pid is no longer alive (an interrupted invocation) is stale and is taken over.
+        """
+        self.lock_path.parent.mkdir(parents=True, exist_ok=True)
+        for _ in range(2):
+            try:
+                fd = os.open(self.lock_path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+            except FileExistsError:
+                try:
+                    pid = int(self.lock_path.read_text().strip() or 0)
+                except (OSError, ValueError):
+                    pid = 0
+                if pid == os.getpid():
+                    return True
+                if pid and _pid_alive(pid):
+                    return False
+                self.lock_path.unlink(missing_ok=True)  # stale: its owner is gone
+                continue
+            with os.fdopen(fd, "w") as f:
+                f.write(str(os.getpid()))
+            return True
+        return False
+
+    def unlock(self) -> None:
+        try:
+            if int(self.lock_path.read_text().strip() or 0) == os.getpid():
+                self.lock_path.unlink()
+        except (OSError, ValueError):
+            pass
+
     def command(self) -> list[str]:
         exe = Path(sys.executable).parent / "lerobot-continual-train"
         cmd = [str(exe), *self.args, f"--output_dir={self.out_dir}"]
         if self.out_dir.exists():
             cmd.append("--resume=true")
         return cmd
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _running_elsewhere(job: Job) -> bool:
@@ -95,8 +149,23 @@ def _running_elsewhere(job: Job) -> bool:
     return out.returncode == 0 and bool(out.stdout.strip())
 
 
-def run_jobs(jobs: Sequence[Job], *, parallel: int = 2, log_dir: Path | None = None) -> dict[str, int]:
-    """Run the incomplete jobs, ``parallel`` at a time; returns each job's exit code (0 = done before)."""
+def run_jobs(
+    jobs: Sequence[Job],
+    *,
+    parallel: int = 2,
+    log_dir: Path | None = None,
+    prepare: Callable[[Job], bool] | None = None,
+    on_finish: Callable[[Job, int], None] | None = None,
+) -> dict[str, int]:
+    """Run the incomplete jobs, ``parallel`` at a time, in the given order; each job's exit code (0 = done).
+
+    ``prepare(job)`` is called just before a job starts and returns False while the job is not ready
+    (e.g. it waits for the run it starts from); such a job is retried later and the next ready one
+    starts instead. ``on_finish(job, code)`` is called as each job ends (the studies re-summarise there,
+    so results are on disk after every run). A job another process is training (its lock is held, or
+    its output folder is in a running command line) is waited for, not started twice. Jobs that can never
+    become ready (nothing runs here or elsewhere, and ``prepare`` still says no) get code -2.
+    """
     pending = [j for j in jobs if not j.is_complete()]
     codes = {j.name: 0 for j in jobs if j.is_complete()}
     if not pending:
@@ -112,15 +181,30 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int = 2, log_dir: Path | None = N
     }
     env_base.setdefault("MUJOCO_GL", "egl")
     while pending or running:
-        while pending and len(running) < parallel:
-            free = [j for j in pending if not _running_elsewhere(j)]
-            if not free:
+        waiting_elsewhere = False
+        for job in list(pending):
+            if len(running) >= parallel:
                 break
-            job = free[0]
-            pending.remove(job)
             if job.is_complete():
+                pending.remove(job)
                 codes[job.name] = 0
                 continue
+            if not job.try_lock():
+                waiting_elsewhere = True
+                continue
+            if job.is_complete():  # finished by another process between the checks
+                job.unlock()
+                pending.remove(job)
+                codes[job.name] = 0
+                continue
+            if prepare is not None and not prepare(job):
+                job.unlock()
+                continue
+            if _running_elsewhere(job):  # e.g. started by hand, or by a runner without locks
+                job.unlock()
+                waiting_elsewhere = True
+                continue
+            pending.remove(job)
             log_path = (log_dir or job.out_dir.parent) / f"{job.name}.log"
             log_path.parent.mkdir(parents=True, exist_ok=True)
             log = open(log_path, "a")  # noqa: SIM115 - closed when the process ends
@@ -131,15 +215,26 @@ def run_jobs(jobs: Sequence[Job], *, parallel: int = 2, log_dir: Path | None = N
             proc._log = log  # type: ignore[attr-defined]
             running.append((job, proc, time.time()))
             print(f"[study] started {job.name} (log: {log_path})", flush=True)
+        if not running and pending and not waiting_elsewhere:
+            for job in pending:
+                codes[job.name] = -2
+                print(f"[study] {job.name}: never became ready (the run it starts from failed?)", flush=True)
+            break
         time.sleep(2)
         for item in list(running):
             job, proc, t0 = item
             if proc.poll() is not None:
                 proc._log.close()  # type: ignore[attr-defined]
                 running.remove(item)
+                job.unlock()
                 codes[job.name] = proc.returncode
                 state = "done" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
                 print(f"[study] {job.name} {state} in {time.time() - t0:.0f} s", flush=True)
+                if on_finish is not None:
+                    try:
+                        on_finish(job, proc.returncode)
+                    except Exception:  # noqa: BLE001 - a summary must never stop the queue
+                        logger.exception("on_finish failed after %s", job.name)
     return codes
 
 
@@ -153,8 +248,12 @@ def load_run(out_dir: Path) -> dict | None:
         return None
     if not metrics.get("complete"):
         return None
+    if sm.get("joint_reference") or metrics.get("joint_reference"):
+        # the joint reference has one row: the final policy on every task (no sequence, no NBT/FWT)
+        row = np.array([np.nan if v is None else v for v in sm["matrix"][0]], dtype=float)
+        return {"tasks": sm["tasks"], "c": None, "final": row, "joint": True, "metrics": metrics}
     c = np.array([[np.nan if v is None else v for v in row] for row in sm["matrix"]], dtype=float)
-    return {"tasks": sm["tasks"], "c": c, "metrics": metrics}
+    return {"tasks": sm["tasks"], "c": c, "final": c[:, -1], "joint": False, "metrics": metrics}
 
 
 def format_matrix(c: np.ndarray, tasks: Sequence[str], width: int = 18) -> str:

@@ -1,24 +1,43 @@
-"""The paper's studies at the scale this machine allows, resumable, each writing JSON + plots.
+"""The paper's studies at the scale this machine allows: resumable, paired, with both SEMs and plots.
 
-    python benchmarks/study.py --study sampler_comparison --suite fetch_goals
+    python benchmarks/study.py --study baselines --suite fetch_goals
     python benchmarks/study.py --study removal --suite fetch_goals
     python benchmarks/study.py --study ablation --suite fetch_goals
     python benchmarks/study.py --study buffer_sweep --suite fetch_goals
 
-Every (condition, task order) is one ``lerobot-continual-train`` run under ``--runs``; two run side by
-side (one core each). Rerunning skips finished runs and resumes interrupted ones, so a study can be
-spread over several sessions. ``--scale gpu`` swaps in a GPU-sized policy, more steps and more demos
-unchanged otherwise; ``--steps`` / ``--episodes`` / ``--eval_episodes`` override either scale.
+Design (issue 16):
 
-Outputs (``--results``/<study>_<suite>/): ``summary.json`` (per condition: mean ± SEM over orders of FWT,
-NBT, AUC, task-conflict NBT over RandER's top pairs, per-order matrices), ``comparison.png``, the
-exact command, machine and wall time.
+* Every (condition, task order, training seed) is one ``lerobot-continual-train`` run under ``--runs``.
+  Default: all 6 orders of the 3-task sequence (``--orders=all``), ``--seeds=2``, ``--eval_episodes=100``
+  per matrix entry, the competent CPU policy (docs/results/competence_fetch_goals.md).
+* **Reference runs**: for every buffer budget of the study, RandER runs with their *own* training seeds
+  (``--reference_seeds``, seeds 1100+) over the same orders. The task-conflict pairs (top 6, or all
+  where fewer exist, said so) are chosen on them only (:func:`lerobot_anchors.eval.stats.select_conflict_pairs`),
+  never on the runs they score.
+* **The joint reference row** (``--continual.sampler=joint``: one policy trained on all tasks at once
+  with the same total steps) is added when the installed plugin has that strategy (``--joint=auto``).
+* **Statistics**: per condition, each metric's mean with the per-task SEM (the paper's error bars:
+  per-task values over all runs) and the per-run SEM; each condition against its baseline (RandER at
+  the same budget, else sequential fine-tuning) as a paired comparison over (order, seed) with a seeded
+  bootstrap (or exact permutation, ``--pair_method``) 95 % interval, read as "effect" only when the
+  interval excludes zero. Matrix entries carry Wilson intervals.
+* **Resumable, two side by side**: finished runs are never rerun, interrupted ones resume; the summary
+  and page are rewritten after every finished run; a lock file per run lets two invocations (e.g. two
+  studies, ``--parallel=1`` each) share a run directory without training a run twice.
+
+Outputs (``--results``/<study>_<suite>/): ``summary.json``, ``README.md`` (the hand-written
+``reading.md`` is embedded), ``comparison.png`` (bars = mean, error bars = per-task SEM with n, dots =
+runs), ``paired.png`` (paired differences with intervals), ``final_success.png`` (per-run final success
+with Wilson intervals), and for the sweep ``sweep_nbt.png``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import itertools
 import json
+import math
 import os
 import platform
 import sys
@@ -27,34 +46,52 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_anchors.eval.metrics import auc, fwt, mean_sem, nbt, task_conflict_nbt, top_conflict_pairs
-from lerobot_anchors.eval.plots import plot_comparison, plot_sweep
+from lerobot_anchors.eval.metrics import auc_per_task, fwt_per_task, nbt_per_task, pairwise_delta
+from lerobot_anchors.eval.stats import (
+    RunRecord,
+    boundary_forgetting,
+    paired_difference,
+    per_run_sem,
+    per_task_sem,
+    reading,
+    select_conflict_pairs,
+    spearman_interval,
+    wilson_interval,
+)
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/ is a folder of scripts, not a package
-from jobs import CPU_POLICY, GPU_POLICY, Job, load_run, run_jobs, tracking_off  # noqa: E402
+from jobs import GPU_POLICY, STUDY_CPU_POLICY, Job, load_run, run_jobs, tracking_off  # noqa: E402
 
 SUITES = {
-    # short name -> (env.task vocabulary, training tasks)
+    # short name -> training tasks (also the env.task vocabulary)
     "fetch_goals": ["push_left", "push_right", "push_far"],
+    "fetch_goals_carry": ["place_left_high", "place_right_high", "lift_center"],
     "metaworld_pairs": ["drawer-open-v3", "drawer-close-v3", "window-open-v3"],
 }
+SUITE_ENV = {"fetch_goals_carry": "fetch_goals"}  # suites that are a task selection of another env
 SCALES = {
-    "cpu": {"policy": CPU_POLICY, "steps": 600, "episodes": 50, "eval_episodes": 20, "batch_size": 64},
-    "gpu": {"policy": GPU_POLICY, "steps": 5000, "episodes": 100, "eval_episodes": 50, "batch_size": 64},
+    "cpu": {"policy": STUDY_CPU_POLICY, "steps": 5000, "episodes": 50, "eval_episodes": 100, "batch_size": 64},
+    "gpu": {"policy": GPU_POLICY, "steps": 5000, "episodes": 100, "eval_episodes": 100, "batch_size": 64},
 }
 FRAMES = 50  # the "fixed frame count" budget (the paper's 1000 memories, scaled to ~700-frame tasks)
+SEED0 = 1000  # scored runs: seeds 1000, 1001, ...
+REF_SEED0 = 1100  # reference RandER runs: seeds 1100, 1101, ... (never a scored seed)
+METRICS = ("fwt", "nbt", "auc", "final", "conflict_nbt")
+LOWER_IS_BETTER = {"nbt", "conflict_nbt"}
 
 
 def all_conditions() -> dict[str, list[str]]:
     """Every condition of every study, by name; the same name is the same run directory in all studies."""
     frames = ["--continual.buffer.unit=frames", f"--continual.buffer.budget={FRAMES}"]
-    out = {"none": ["--continual.sampler=none"]}
+    out = {"none": ["--continual.sampler=none"], "joint": ["--continual.sampler=joint"]}
     budgets = {f"{FRAMES}fr": frames}
-    for b in (0.005, 0.01, 0.05, 0.2):
+    for b in (0.005, 0.01, 0.02, 0.05, 0.1, 0.2):
         budgets[f"{b:g}"] = ["--continual.buffer.unit=fraction", f"--continual.buffer.budget={b}"]
     for label, budget in budgets.items():
         out[f"fixed@{label}"] = ["--continual.sampler=fixed", *budget]
         out[f"random@{label}"] = ["--continual.sampler=random", *budget]
+        out[f"mir@{label}"] = ["--continual.sampler=mir", *budget]
+        out[f"gss@{label}"] = ["--continual.sampler=gss", *budget]
         for share in (0.1, 0.2):
             out[f"anchor{int(share * 100)}@{label}"] = [
                 "--continual.sampler=anchor",
@@ -76,7 +113,26 @@ def all_conditions() -> dict[str, list[str]]:
 
 
 fr = f"@{FRAMES}fr"
+SWEEP = (0.005, 0.01, 0.02, 0.05, 0.1)
 STUDIES: dict[str, list[str]] = {
+    # Study 1 (issue 16): every baseline at 1 % of past data, and the joint reference row.
+    "baselines": [
+        "none",
+        "fixed@0.01",
+        "random@0.01",
+        "mir@0.01",
+        "gss@0.01",
+        "anchor10@0.01",
+        "anchor20@0.01",
+        "anchor_no_dis20@0.01",
+        "joint",
+    ],
+    # Study 2: removal of the top 1 / 5 / 10 % anchors from RandER's draw.
+    "removal": ["random@0.01", "minus1pct@0.01", "minus5pct@0.01", "minus10pct@0.01"],
+    "ablation": ["random@0.01", "anchor20@0.01", "anchor_no_dis20@0.01"],
+    # Study 3: AnchorER vs RandER over budgets.
+    "buffer_sweep": [f"{m}@{b:g}" for b in SWEEP for m in ("random", "anchor20")],
+    # The first studies' settings (50-frame budget), kept so their run folders stay addressable.
     "sampler_comparison": [
         "none",
         f"fixed{fr}",
@@ -88,28 +144,67 @@ STUDIES: dict[str, list[str]] = {
         "anchor10@0.01",
         "anchor20@0.01",
     ],
-    "removal": [f"random{fr}", f"minus1pct{fr}", f"minus5pct{fr}", f"minus10pct{fr}"],
-    "ablation": [f"random{fr}", f"anchor20{fr}", f"anchor_no_dis20{fr}"],
-    "buffer_sweep": [f"{m}@{b:g}" for b in (0.005, 0.01, 0.05, 0.2) for m in ("random", "anchor20")],
-    # Studies 1 (at the frame budget) and 2 in one queue, most informative runs first.
-    "core": [
-        f"random{fr}",
-        f"anchor20{fr}",
-        f"minus10pct{fr}",
-        "none",
-        f"fixed{fr}",
-        f"anchor10{fr}",
-        f"minus5pct{fr}",
-        f"minus1pct{fr}",
-    ],
+    "removal_50fr": [f"random{fr}", f"minus1pct{fr}", f"minus5pct{fr}", f"minus10pct{fr}"],
+    "ablation_50fr": [f"random{fr}", f"anchor20{fr}", f"anchor_no_dis20{fr}"],
+    # Only sequential fine-tuning: the competence check of a configuration.
+    "competence": ["none"],
 }
 
 
-def conditions(study: str) -> dict[str, list[str]]:
+def budget_of(name: str) -> str:
+    """``random@0.01`` -> ``0.01``; conditions without a buffer (none, joint) -> ``none``."""
+    return name.split("@", 1)[1] if "@" in name else "none"
+
+
+def sampler_of(cargs: list[str]) -> str:
+    return next(a.split("=", 1)[1] for a in cargs if a.startswith("--continual.sampler="))
+
+
+def installed_strategies() -> set[str]:
+    from lerobot_anchors.samplers.registry import strategy_names
+
+    return set(strategy_names())
+
+
+def miner_fields() -> set[str]:
+    from lerobot_anchors.config import MinerConfig
+
+    return {f.name for f in dataclasses.fields(MinerConfig)}
+
+
+def conditions(study: str, joint: str = "auto") -> tuple[dict[str, list[str]], list[str]]:
+    """The study's conditions (name -> flags) and notes on what was left out and why."""
     if study not in STUDIES:
         raise SystemExit(f"--study={study!r} is unknown; choose from {', '.join(STUDIES)}")
     table = all_conditions()
-    return {name: table[name] for name in STUDIES[study]}
+    names = list(STUDIES[study])
+    notes: list[str] = []
+    have = installed_strategies()
+    for name in list(names):
+        sampler = sampler_of(table[name])
+        if name == "joint" and joint == "off":
+            names.remove(name)
+            notes.append("joint reference row left out (--joint=off)")
+        elif sampler not in have:
+            if name == "joint" and joint == "on":
+                raise SystemExit(
+                    "--joint=on but the installed lerobot_anchors has no `joint` strategy; update the plugin "
+                    "or pass --joint=auto"
+                )
+            names.remove(name)
+            notes.append(f"{name} left out: the installed plugin has no `{sampler}` strategy")
+    return {n: table[n] for n in names}, notes
+
+
+def concentration_flags(sampler: str) -> list[str]:
+    """Flags that make a buffer run report its anchor concentration, independently mined where possible."""
+    fields = miner_fields()
+    out = []
+    if sampler not in ("none", "joint", "anchor", "anchor_no_disagreement") and "measure_concentration" in fields:
+        out.append("--continual.miner.measure_concentration=true")
+    if sampler not in ("none", "joint") and "independent_concentration" in fields:
+        out.append("--continual.miner.independent_concentration=true")
+    return out
 
 
 def clone_first_task(base: Path, out: Path, steps: int) -> bool:
@@ -136,76 +231,101 @@ def clone_first_task(base: Path, out: Path, steps: int) -> bool:
         loss=[[row[0]] + [None] * (n - 1) for row in state["loss"]],
         global_step=steps,
     )
-    tmp = out.with_name(out.name + ".cloning")
+    tmp = out.with_name(f"{out.name}.cloning-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     shutil.copytree(ckpt, tmp / "checkpoints" / ckpt.name, symlinks=True)
     (tmp / "checkpoints" / "last").symlink_to(ckpt.name)
     task0 = next((base / "continual" / "tasks").glob("00_*"))
     shutil.copytree(task0, tmp / "continual" / "tasks" / task0.name)
     (tmp / "continual" / "state.json").write_text(json.dumps(state, indent=2))
-    tmp.rename(out)
+    try:
+        tmp.rename(out)
+    except OSError:  # another invocation cloned it first
+        shutil.rmtree(tmp, ignore_errors=True)
+        return False
     return True
 
 
-def task_orders(tasks: list[str], n: int) -> list[list[str]]:
-    """Cyclic rotations: every task is first once, and each pair is seen in both directions."""
-    return [tasks[k % len(tasks) :] + tasks[: k % len(tasks)] for k in range(n)]
+def task_orders(tasks: list[str], n: int | str) -> list[list[str]]:
+    """``"all"``: every permutation (6 for 3 tasks). An int: that many, cyclic rotations first (every task
+    first once), then the reversed rotations (each pair seen in both directions), then the rest."""
+    perms = [list(p) for p in itertools.permutations(tasks)]
+    if n == "all":
+        return perms
+    n = int(n)
+    if n < 1:
+        raise SystemExit(f"--orders={n} must be >= 1 or 'all'")
+    k = len(tasks)
+    rot = [tasks[i:] + tasks[:i] for i in range(k)]
+    rev = [list(reversed(r)) for r in rot]
+    out: list[list[str]] = []
+    for o in rot + rev + perms:
+        if o not in out:
+            out.append(o)
+    return out[: min(n, len(out))]
 
 
-def ensure_dataset(suite_name: str, tasks: list[str], episodes: int, root: Path) -> list[str]:
+def ensure_dataset(
+    suite_name: str, tasks: list[str], episodes: int, root: Path, conditioning: str, generate: bool = True
+) -> list[str]:
+    """The study's dataset (generated once, seed 0) and the task descriptions the runs are ordered by."""
     from lerobot_anchors.data.generate import generate_dataset
     from lerobot_anchors.envs.common import make_suite
 
-    suite = make_suite(suite_name, tasks=tasks)
-    if not (root / "meta" / "info.json").exists():
+    suite = make_suite(SUITE_ENV.get(suite_name, suite_name), tasks=tasks, conditioning=conditioning)
+    if generate and not (root / "meta" / "info.json").exists():
         generate_dataset(
             suite, tasks, episodes_per_task=episodes, repo_id=f"local/{suite_name}_study", root=root, seed=0
         )
     return [suite.task_description(t) for t in tasks]
 
 
-def main(argv=None) -> int:
+# --------------------------------------------------------------------------------------------------------
+# main
+# --------------------------------------------------------------------------------------------------------
+def parse_args(argv=None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--study", required=True)
+    p.add_argument("--study", required=True, help=f"one of {', '.join(STUDIES)}")
     p.add_argument("--suite", default="fetch_goals", choices=sorted(SUITES))
     p.add_argument("--scale", default="cpu", choices=sorted(SCALES))
-    p.add_argument("--orders", type=int, default=3)
-    p.add_argument("--seeds", type=int, default=1, help="training seeds per order")
-    p.add_argument("--steps", type=int)
-    p.add_argument("--episodes", type=int)
-    p.add_argument("--eval_episodes", type=int)
+    p.add_argument("--orders", default="all", help="'all' (every permutation) or a number of task orders")
+    p.add_argument("--seeds", type=int, default=2, help="training seeds per order (seeds 1000, 1001, ...)")
+    p.add_argument(
+        "--reference_seeds", type=int, default=1, help="RandER reference runs per order and budget (seeds 1100+)"
+    )
+    p.add_argument("--n_pairs", type=int, default=6, help="task-conflict pairs to keep (the paper: 6)")
+    p.add_argument("--pair_method", default="bootstrap", choices=("bootstrap", "permutation"))
+    p.add_argument("--joint", default="auto", choices=("auto", "on", "off"), help="the joint reference row")
+    p.add_argument("--conditioning", default="onehot", choices=("onehot", "language"))
+    p.add_argument("--steps", type=int, help="steps per task (default: the scale's)")
+    p.add_argument("--episodes", type=int, help="expert demos per task")
+    p.add_argument("--eval_episodes", type=int, help="evaluation episodes per matrix entry (>= 100 advised)")
     p.add_argument("--batch_size", type=int)
     p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--parallel", type=int, default=2)
+    p.add_argument("--parallel", type=int, default=2, help="runs at a time (one torch thread each)")
     p.add_argument("--only", default="", help="comma-separated condition names to run (default: all)")
     p.add_argument("--runs", type=Path, default=Path("outputs/studies"))
     p.add_argument("--results", type=Path, default=Path("docs/results"))
     p.add_argument("--summarize_only", action="store_true", help="collect finished runs, start nothing")
-    p.add_argument(
-        "--produced_by", default="", help="for the results page: the commands that trained the runs"
-    )
+    p.add_argument("--produced_by", default="", help="for the results page: the commands that trained the runs")
     args = p.parse_args(argv)
-    scale = dict(SCALES[args.scale])
-    for key in ("steps", "episodes", "eval_episodes", "batch_size"):
-        if getattr(args, key) is not None:
-            scale[key] = getattr(args, key)
+    if args.seeds < 1 or args.reference_seeds < 0:
+        p.error("--seeds must be >= 1 and --reference_seeds >= 0")
+    if args.eval_episodes is not None and args.eval_episodes < 1:
+        p.error("--eval_episodes must be >= 1")
+    return args
 
-    tasks = SUITES[args.suite]
-    runs_root = (args.runs / args.suite).resolve()
-    data_root = runs_root / f"data_{scale['episodes']}ep"
-    descriptions = ensure_dataset(args.suite, tasks, scale["episodes"], data_root)
-    desc_of = dict(zip(tasks, descriptions))
-    conds = conditions(args.study)
-    if args.only:
-        conds = {k: v for k, v in conds.items() if k in args.only.split(",")}
-    tag = f"s{scale['steps']}_b{scale['batch_size']}_e{scale['episodes']}"
+
+def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag) -> dict[tuple[str, int, int], dict]:
+    """Every run of the study: the scored conditions, the reference RandER runs, the joint row."""
     common = [
         f"--dataset.repo_id=local/{args.suite}_study",
-        f"--dataset.root={data_root}",
+        f"--dataset.root={runs_root / data_dir_name(scale, args.conditioning)}",
         *scale["policy"],
         f"--policy.optimizer_lr={args.lr}",
-        f"--env.type={args.suite}",
+        f"--env.type={SUITE_ENV.get(args.suite, args.suite)}",
         f"--env.task={','.join(tasks)}",
+        *([f"--env.conditioning={args.conditioning}"] if args.conditioning != "onehot" else []),
         f"--continual.steps_per_task={scale['steps']}",
         f"--batch_size={scale['batch_size']}",
         "--continual.replay_share=0.5",
@@ -215,115 +335,501 @@ def main(argv=None) -> int:
         "--log_freq=200",
         *tracking_off(),
     ]
-    jobs: dict[tuple[str, int, int], Job] = {}
-    for name, cargs in conds.items():
-        for k, order in enumerate(task_orders(tasks, args.orders)):
+    orders = task_orders(tasks, args.orders)
+    budgets = sorted({budget_of(n) for n in conds} - {"none"})
+    table = all_conditions()
+    jobs: dict[tuple[str, int, int], dict] = {}
+
+    def add(name, cargs, k, order, seed, reference=False):
+        order_flag = f"--continual.tasks=[{','.join(desc_of[t] for t in order)}]"
+        out = runs_root / tag / name.replace("@", "_at_") / f"order{k}_seed{seed - SEED0}"
+        sampler = sampler_of(cargs)
+        job = Job(
+            f"{name}-o{k}-s{seed - SEED0}",
+            out,
+            [*common, *cargs, *concentration_flags(sampler), order_flag, f"--seed={seed}"],
+        )
+        jobs[(name, k, seed)] = {
+            "job": job,
+            "condition": name,
+            "sampler": sampler,
+            "budget": budget_of(name),
+            "order": k,
+            "seed": seed,
+            "reference": reference,
+        }
+
+    for k, order in enumerate(orders):
+        for s in range(args.seeds):
+            for name, cargs in conds.items():
+                if sampler_of(cargs) != "joint":
+                    add(name, cargs, k, order, SEED0 + s)
+        for b in budgets:
+            for s in range(args.reference_seeds):
+                add(f"random@{b}", table[f"random@{b}"], k, order, REF_SEED0 + s, reference=True)
+    for name, cargs in conds.items():  # the joint row does not depend on the order: one per seed
+        if sampler_of(cargs) == "joint":
             for s in range(args.seeds):
-                order_flag = f"--continual.tasks=[{','.join(desc_of[t] for t in order)}]"
-                out = runs_root / tag / name.replace("@", "_at_") / f"order{k}_seed{s}"
-                jobs[(name, k, s)] = Job(
-                    f"{name}-o{k}-s{s}", out, [*common, *cargs, order_flag, f"--seed={1000 + s}"]
-                )
+                add(name, cargs, 0, orders[0], SEED0 + s)
+    return jobs
 
+
+def data_dir_name(scale: dict, conditioning: str) -> str:
+    return f"data_{scale['episodes']}ep" + ("" if conditioning == "onehot" else f"_{conditioning}")
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    scale = dict(SCALES[args.scale])
+    for key in ("steps", "episodes", "eval_episodes", "batch_size"):
+        if getattr(args, key) is not None:
+            scale[key] = getattr(args, key)
+    conds, notes = conditions(args.study, args.joint)
+    if args.only:
+        conds = {k: v for k, v in conds.items() if k in args.only.split(",")}
+    tasks = SUITES[args.suite]
+    runs_root = (args.runs / args.suite).resolve()
+    data_root = runs_root / data_dir_name(scale, args.conditioning)
+    descriptions = ensure_dataset(
+        args.suite, tasks, scale["episodes"], data_root, args.conditioning, generate=not args.summarize_only
+    )
+    desc_of = dict(zip(tasks, descriptions))
+    tag = f"s{scale['steps']}_b{scale['batch_size']}_e{scale['episodes']}_ev{scale['eval_episodes']}"
+    if args.scale != "cpu" or args.conditioning != "onehot":
+        tag += f"_{args.scale}_{args.conditioning}"
+    jobs = build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag)
+    log_dir = runs_root / tag / "logs"
+    argv_list = list(argv if argv is not None else sys.argv[1:])
     t0 = time.time()
-    if not args.summarize_only:
-        # Phase 1: one base run per (order, seed) trains task 0 (and, as the "none" condition, the rest).
-        base_name = "none" if "none" in conds else next(iter(conds))
-        bases = {(k, s): j for (n, k, s), j in jobs.items() if n == base_name}
-        codes = run_jobs(list(bases.values()), parallel=args.parallel, log_dir=runs_root / tag / "logs")
-        # Phase 2: every other condition starts from its base run's first task.
-        for (name, k, s), job in jobs.items():
-            if name != base_name and clone_first_task(bases[(k, s)].out_dir, job.out_dir, scale["steps"]):
-                print(f"[study] {job.name}: starts from {bases[(k, s)].name}'s task 0", flush=True)
-        others = [j for (n, _, _), j in jobs.items() if n != base_name]
-        codes.update(run_jobs(others, parallel=args.parallel, log_dir=runs_root / tag / "logs"))
-        failed = {k: v for k, v in codes.items() if v}
-        if failed:
-            print(f"[study] failed runs: {failed}", file=sys.stderr)
-    wall = time.time() - t0
 
+    def summarize() -> dict:
+        return write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, time.time() - t0)
+
+    if not args.summarize_only:
+        # A run whose first task another run of the same (order, seed) has trained starts from it.
+        bases: dict[tuple[int, int], Job] = {}
+        for key in sorted(jobs, key=lambda k: (k[0] != "none",)):
+            meta = jobs[key]
+            if meta["sampler"] != "joint":
+                bases.setdefault((meta["order"], meta["seed"]), meta["job"])
+        failed: set[str] = set()
+        base_of = {
+            meta["job"].name: bases[(meta["order"], meta["seed"])]
+            for meta in jobs.values()
+            if meta["sampler"] != "joint"
+        }
+
+        def prepare(job: Job) -> bool:
+            base = base_of.get(job.name)
+            if base is None or base is job or job.out_dir.exists():
+                return True
+            if base.is_complete() or base.name in failed:
+                if clone_first_task(base.out_dir, job.out_dir, scale["steps"]):
+                    print(f"[study] {job.name}: starts from {base.name}'s task 0", flush=True)
+                return True
+            ckpt = base.out_dir / "checkpoints" / f"{scale['steps']:06d}"
+            if ckpt.exists() and clone_first_task(base.out_dir, job.out_dir, scale["steps"]):
+                print(f"[study] {job.name}: starts from {base.name}'s task 0", flush=True)
+                return True
+            return False
+
+        def on_finish(job: Job, code: int) -> None:
+            if code:
+                failed.add(job.name)
+            summarize()
+
+        queue = sorted(jobs.values(), key=lambda m: (m["order"], m["seed"] >= REF_SEED0, m["seed"]))
+        codes = run_jobs(
+            [m["job"] for m in queue], parallel=args.parallel, log_dir=log_dir, prepare=prepare, on_finish=on_finish
+        )
+        bad = {k: v for k, v in codes.items() if v}
+        if bad:
+            print(f"[study] failed runs: {bad}", file=sys.stderr)
+    summary = summarize()
+    print(format_summary(summary))
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------------
+# summary
+# --------------------------------------------------------------------------------------------------------
+def _finite_mean(x) -> float:
+    a = np.asarray(x, dtype=float)
+    a = a[np.isfinite(a)]
+    return float(a.mean()) if a.size else float("nan")
+
+
+def run_values(r: dict, pairs: list[tuple[str, str]] | None) -> tuple[dict[str, float], dict[str, list[float]]]:
+    """One run's scalar metrics and per-task values (joint runs: only ``final``)."""
+    final = list(r["final"])
+    if r["joint"]:
+        return {"final": _finite_mean(final)}, {"final": final}
+    c, order = r["c"], r["tasks"]
+    per = {
+        "fwt": fwt_per_task(c).tolist(),
+        "nbt": nbt_per_task(c).tolist(),
+        "auc": auc_per_task(c).tolist(),
+        "final": final,
+    }
+    scal = {k: _finite_mean(v) for k, v in per.items()}
+    if pairs:
+        delta = pairwise_delta(c)
+        pos = {t: i for i, t in enumerate(order)}
+        ds = [float(delta[pos[a], pos[b]]) for a, b in pairs if a in pos and b in pos and pos[a] < pos[b]]
+        per["conflict_nbt"] = ds
+        scal["conflict_nbt"] = _finite_mean(ds)
+    for key in ("anchor_concentration", "anchor_concentration_independent"):
+        v = r["metrics"].get(key)
+        if v is not None:
+            scal[key] = float(v)
+            per[key] = [x for x in r["metrics"].get(f"{key}_per_task", [v]) if x is not None]
+    return scal, per
+
+
+def forecast_points(out_dir: Path, c: np.ndarray, tasks: list[str]) -> list[tuple[float, float, str]]:
+    """(forecast, measured Delta, label) for every old task at every boundary of one run that has a
+    forecast in its mining report; measured = c[i, n-1] - c[i, n] (the paper's Delta_{i,n})."""
+    pts = []
+    for n in range(1, len(tasks)):
+        found = sorted((out_dir / "continual" / "tasks").glob(f"{n:02d}_*/mining_report.json"))
+        if not found:
+            continue
+        try:
+            fc = json.loads(found[0].read_text()).get("forecast") or {}
+        except (OSError, ValueError):
+            continue
+        measured = boundary_forgetting(c, n)
+        for item in fc.get("per_task", []):
+            i = item.get("task_index")
+            if i is not None and i in measured and item.get("forecast") is not None:
+                pts.append((float(item["forecast"]), measured[i], f"{tasks[i]} <- {tasks[n]}"))
+    return pts
+
+
+def baseline_of(name: str, conds: dict) -> str | None:
+    """The condition ``name`` is compared with: RandER at its budget, else sequential fine-tuning."""
+    b = budget_of(name)
+    if name.startswith("joint"):
+        return None
+    if b != "none" and not name.startswith("random@") and f"random@{b}" in conds:
+        return f"random@{b}"
+    if name != "none" and "none" in conds:
+        return "none"
+    return None
+
+
+def extra_comparisons(study: str, conds: dict) -> list[tuple[str, str]]:
+    out = []
+    for name in conds:
+        if name.startswith("anchor_no_dis20@") and f"anchor20@{budget_of(name)}" in conds:
+            out.append((name, f"anchor20@{budget_of(name)}"))
+    if study == "buffer_sweep":  # does AnchorER at a small budget match RandER at a larger one?
+        for small, large in itertools.combinations(SWEEP, 2):
+            a, b = f"anchor20@{small:g}", f"random@{large:g}"
+            if a in conds and b in conds:
+                out.append((a, b))
+    return out
+
+
+def write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, wall) -> dict:
     results = {}
-    for key, job in jobs.items():
-        r = load_run(job.out_dir)
+    for key, meta in jobs.items():
+        r = load_run(meta["job"].out_dir)
         if r is not None:
             results[key] = r
-    job_logs = {key: runs_root / tag / "logs" / f"{job.name}.log" for key, job in jobs.items()}
-    ref_name = next((n for n in conds if n.startswith("random")), None)
-    ref = [(r["c"], r["tasks"]) for (n, _, _), r in results.items() if n == ref_name]
-    pairs = top_conflict_pairs(ref, n=min(3, len(tasks) * (len(tasks) - 1) // 2)) if ref else []
-    summary: dict = {
+    refs = [
+        RunRecord(m["condition"], m["sampler"], m["budget"], m["order"], m["seed"], results[k]["tasks"], results[k]["c"])
+        for k, m in jobs.items()
+        if m["reference"] and k in results
+    ]
+    scored = [
+        RunRecord(m["condition"], m["sampler"], m["budget"], m["order"], m["seed"], [], None)
+        for k, m in jobs.items()
+        if not m["reference"]
+    ]
+    pair_sets = select_conflict_pairs(refs, scored, n=args.n_pairs) if refs else {}
+    budgets = sorted({budget_of(n) for n in conds} - {"none"})
+
+    def pairs_for(name: str):
+        b = budget_of(name)
+        if b == "none" and len(budgets) == 1:
+            b = budgets[0]
+        return pair_sets[b].pairs if b in pair_sets else None
+
+    cond_out: dict = {}
+    values: dict[str, dict[str, dict]] = {}  # condition -> metric -> {(order, seed): value}
+    for name in conds:
+        keys = sorted(k for k in results if k[0] == name and not jobs[k]["reference"])
+        scal_by, per_by, runs = {}, {}, []
+        for k in keys:
+            r = results[k]
+            scal, per = run_values(r, pairs_for(name))
+            pk = (k[1], k[2])
+            for m, v in scal.items():
+                scal_by.setdefault(m, {})[pk] = v
+            for m, v in per.items():
+                per_by.setdefault(m, []).append(v)
+            n_ep = scale["eval_episodes"]
+            mat = [r["final"].tolist()] if r["joint"] else r["c"].tolist()
+            runs.append(
+                {
+                    "order": k[1],
+                    "seed": k[2],
+                    "tasks": r["tasks"],
+                    "success_matrix": [[None if v != v else v for v in row] for row in mat],
+                    "wilson_95": [
+                        [None if v != v else [round(x, 4) for x in _wilson(v, n_ep)] for v in row] for row in mat
+                    ],
+                    "joint": r["joint"],
+                    "wall_s": _run_wall(log_dir / f"{jobs[k]['job'].name}.log"),
+                    **{m: (None if v != v else v) for m, v in scal.items()},
+                }
+            )
+        values[name] = scal_by
+        cond_out[name] = {
+            "n_runs": len(keys),
+            "budget": budget_of(name),
+            "metrics": {
+                m: {
+                    "per_run": per_run_sem(list(scal_by[m].values())).as_dict(),
+                    "per_task": per_task_sem(per_by[m]).as_dict(),
+                }
+                for m in scal_by
+            },
+            "per_run": runs,
+        }
+    comparisons = []
+    pairs_to_do = [(n, baseline_of(n, conds)) for n in conds]
+    pairs_to_do = [(a, b) for a, b in pairs_to_do if b] + extra_comparisons(args.study, conds)
+    for a, b in pairs_to_do:
+        for m in METRICS + ("anchor_concentration_independent",):
+            va, vb = values.get(a, {}).get(m), values.get(b, {}).get(m)
+            if not va or not vb:
+                continue
+            cmp = paired_difference(va, vb, method=args.pair_method, seed=0)
+            if not cmp.keys:
+                continue
+            comparisons.append({"a": a, "b": b, "metric": m, **cmp.as_dict()})
+    # the forgetting forecast against the forgetting measured at the same boundary, every scored run
+    fpts = []
+    for k, r in results.items():
+        if not jobs[k]["reference"] and not r["joint"]:
+            fpts += forecast_points(jobs[k]["job"].out_dir, r["c"], r["tasks"])
+    forecast = None
+    if fpts:
+        iv = spearman_interval([p[0] for p in fpts], [p[1] for p in fpts], seed=0)
+        forecast = {"spearman": iv.as_dict(), "reading": reading(iv), "n_points": len(fpts), "target": 0.6}
+    refs_out = {b: ps.as_dict() for b, ps in pair_sets.items()}
+    summary = {
         "study": args.study,
         "suite": args.suite,
         "scale": args.scale,
-        "settings": scale | {"policy": None},
+        "conditioning": args.conditioning,
+        "settings": {k: v for k, v in scale.items() if k != "policy"}
+        | {
+            "orders": [o for o in task_orders(SUITES[args.suite], args.orders)],
+            "seeds": [SEED0 + s for s in range(args.seeds)],
+            "reference_seeds": [REF_SEED0 + s for s in range(args.reference_seeds)],
+            "pair_method": args.pair_method,
+        },
         "policy_flags": scale["policy"],
-        "conflict_pairs": pairs,
-        "conditions": {},
+        "notes": notes,
+        "fwt_reached": cond_out.get("none", {}).get("metrics", {}).get("fwt", {}).get("per_run"),
+        "conflict_pairs": refs_out,
+        "reference_runs": sum(1 for k in results if jobs[k]["reference"]),
+        "conditions": cond_out,
+        "comparisons": comparisons,
+        "forecast_validation": forecast,
+        "command": " ".join(["python", "benchmarks/study.py"] + [a for a in argv_list if not a.startswith("--produced_by")]),
+        "produced_by": args.produced_by,
+        "machine": f"{_cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, "
+        + ("GPU" if args.scale == "gpu" else "no GPU"),
+        "wall_s_this_invocation": wall,
     }
-    for name in conds:
-        rs = [r for (n, _, _), r in sorted(results.items()) if n == name]
-        per = {
-            "fwt": [fwt(r["c"]) for r in rs],
-            "nbt": [nbt(r["c"]) for r in rs],
-            "auc": [auc(r["c"]) for r in rs],
-            "conflict_nbt": [task_conflict_nbt(r["c"], r["tasks"], pairs) for r in rs] if pairs else [],
-            "anchor_concentration": [
-                r["metrics"]["anchor_concentration"]
-                for r in rs
-                if r["metrics"].get("anchor_concentration") is not None
-            ],
-        }
-        summary["conditions"][name] = {
-            "n_runs": len(rs),
-            **{k: dict(zip(("mean", "sem"), mean_sem(v))) for k, v in per.items() if v},
-            "per_run": [
-                {
-                    "tasks": r["tasks"],
-                    "success_matrix": r["c"].tolist(),
-                    "wall_s": _run_wall(job_logs.get(key)),
-                }
-                for key, r in sorted(results.items())
-                if key[0] == name
-            ],
-        }
     out_dir = args.results / f"{args.study}_{args.suite}"
     out_dir.mkdir(parents=True, exist_ok=True)
-    summary["command"] = " ".join(
-        ["python", "benchmarks/study.py"]
-        + [a for a in (argv if argv is not None else sys.argv[1:]) if not a.startswith("--produced_by")]
-    )
-    summary["produced_by"] = args.produced_by
-    summary["machine"] = (
-        f"{_cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, no GPU"
-    )
-    summary["wall_s_this_invocation"] = wall
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_nan_none))
-    done = {n: s for n, s in summary["conditions"].items() if s["n_runs"]}
-    if done:
-        plot_comparison(
-            {
-                n: {k: (s[k]["mean"], s[k]["sem"]) for k in ("nbt", "auc", "fwt") if k in s}
-                for n, s in done.items()
-            },
-            out_dir / "comparison.png",
-            title=f"{args.study} ({args.suite})",
-        )
-        if args.study == "buffer_sweep":
-            xs = sorted({float(n.split("@")[1]) for n in done})
-            series = {}
-            for method in ("random", "anchor20"):
-                m = [done.get(f"{method}@{x}", {}).get("nbt", {"mean": np.nan, "sem": np.nan}) for x in xs]
-                series[method] = ([v["mean"] for v in m], [v["sem"] for v in m])
-            plot_sweep(
-                xs, series, out_dir / "sweep_nbt.png", xlabel="buffer (fraction of past data)", ylabel="NBT"
-            )
-    reading = out_dir / "reading.md"  # the hand-written interpretation, kept across re-summaries
+    tmp = out_dir / f".summary.json.{os.getpid()}"
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    tmp.replace(out_dir / "summary.json")
+    try:
+        write_plots(summary, out_dir)
+    except Exception as exc:  # noqa: BLE001 - a plot must never lose the summary
+        print(f"[study] plotting failed: {exc!r}", file=sys.stderr)
+    reading_path = out_dir / "reading.md"  # the hand-written interpretation, kept across re-summaries
     page = format_markdown(summary)
-    if reading.exists():
-        page = page.replace("(written by hand below, from the numbers above)\n", reading.read_text())
+    if reading_path.exists():
+        page = page.replace("(written by hand in reading.md, from the numbers above)\n", reading_path.read_text())
     (out_dir / "README.md").write_text(page)
-    print(format_summary(summary))
-    return 0
+    return summary
+
+
+def _wilson(rate: float, n: int) -> tuple[float, float]:
+    iv = wilson_interval(float(rate), n)
+    return iv.low, iv.high
+
+
+# --------------------------------------------------------------------------------------------------------
+# plots
+# --------------------------------------------------------------------------------------------------------
+def _grouped_positions(names: list[str]) -> tuple[list[float], list[tuple[str, float]]]:
+    """x positions with a gap between budgets, and (budget label, centre) for each group."""
+    xs, groups, x, last = [], [], 0.0, None
+    start = 0.0
+    for n in names:
+        b = budget_of(n)
+        if last is not None and b != last:
+            groups.append((last, (start + x - 1) / 2))
+            x += 0.6
+            start = x
+        if last is None:
+            start = x
+        xs.append(x)
+        x += 1
+        last = b
+    if names:
+        groups.append((last, (start + x - 1) / 2))
+    return xs, groups
+
+
+def write_plots(summary: dict, out_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conds = {n: s for n, s in summary["conditions"].items() if s["n_runs"]}
+    if not conds:
+        return
+    names = sorted(conds, key=lambda n: (_budget_key(budget_of(n)), list(summary["conditions"]).index(n)))
+    xs, groups = _grouped_positions(names)
+    panels = [
+        (m, t)
+        for m, t in (
+            ("nbt", "NBT (lower = less forgetting)"),
+            ("conflict_nbt", "conflict NBT (lower better)"),
+            ("auc", "AUC (higher better)"),
+            ("fwt", "FWT (higher better)"),
+            ("final", "final avg success"),
+            ("anchor_concentration_independent", "anchor conc. (indep. mining)"),
+            ("anchor_concentration", "anchor conc. (building mining)"),
+        )
+        if any(m in conds[n]["metrics"] for n in names)
+    ]
+    ncols = min(3, len(panels))
+    nrows = math.ceil(len(panels) / ncols)
+    width = max(3.2, 0.5 * len(names) + 1.5)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(width * ncols, 4.8 * nrows), squeeze=False)
+    for ax in axes.flat[len(panels) :]:
+        ax.set_visible(False)
+    rng = np.random.default_rng(0)
+    for ax, (m, title) in zip(axes.flat, panels):
+        ns = []
+        for x, n in zip(xs, names):
+            e = conds[n]["metrics"].get(m)
+            if not e:
+                continue
+            pt = e["per_task"]
+            mean = pt["mean"] if pt["mean"] is not None else e["per_run"]["mean"]
+            sem = pt["sem"] if pt["sem"] is not None else 0.0
+            ax.bar(x, mean if mean is not None else 0.0, width=0.7, color="#9ecae1", edgecolor="#3182bd")
+            ax.errorbar(x, mean, yerr=sem, color="black", capsize=3, lw=1)
+            runs = [r.get(m) for r in conds[n]["per_run"] if r.get(m) is not None]
+            ax.scatter(x + rng.uniform(-0.18, 0.18, len(runs)), runs, s=12, color="#e6550d", zorder=3)
+            ns.append(pt["n"])
+        ax.axhline(0, color="grey", lw=0.5)
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks(xs)
+        ax.set_xticklabels([n.split("@")[0] for n in names], rotation=60, ha="right", fontsize=8)
+        for label, centre in groups:
+            ax.annotate(
+                f"budget {label}", (centre, 0), xycoords=("data", "axes fraction"), xytext=(0, -62), textcoords="offset points",
+                ha="center", fontsize=7, color="#555",
+            )
+        ax.set_xlabel(f"error bars: per-task SEM (n = {min(ns) if ns else 0}–{max(ns) if ns else 0} per bar)", fontsize=7)
+    fig.suptitle(
+        f"{summary['study']} on {summary['suite']}: bars = mean, dots = runs (orders x seeds), "
+        f"{summary['settings']['eval_episodes']} eval episodes per entry",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(out_dir / "comparison.png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    comps = [c for c in summary["comparisons"] if c["metric"] in ("nbt", "conflict_nbt", "final")]
+    if comps:
+        fig, ax = plt.subplots(figsize=(7.5, 0.35 * len(comps) + 1.4))
+        for y, c in enumerate(comps):
+            lo, hi = _num(c["low"]), _num(c["high"])
+            est = c["estimate"]
+            color = "#d62728" if c["reading"] == "effect" else "#7f7f7f"
+            lo_d, hi_d = (lo if math.isfinite(lo) else est - 1), (hi if math.isfinite(hi) else est + 1)
+            ax.plot([lo_d, hi_d], [y, y], color=color, lw=2)
+            ax.plot(est, y, "o", color=color)
+        ax.axvline(0, color="black", lw=0.7)
+        ax.set_yticks(range(len(comps)))
+        ax.set_yticklabels([f"{c['metric']}: {c['a']} − {c['b']} (n={c['n']})" for c in comps], fontsize=7)
+        ax.set_xlabel(f"mean paired difference, 95 % {summary['settings']['pair_method']} interval (red: excludes 0)")
+        fig.tight_layout()
+        fig.savefig(out_dir / "paired.png", dpi=120, bbox_inches="tight")
+        plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(max(4.0, 0.6 * len(names) + 1.5), 4.0))
+    n_ep = summary["settings"]["eval_episodes"]
+    for x, n in zip(xs, names):
+        runs = conds[n]["per_run"]
+        for j, r in enumerate(runs):
+            final = [row[-1] for row in r["success_matrix"]] if not r["joint"] else r["success_matrix"][0]
+            for t, v in enumerate(final):
+                if v is None:
+                    continue
+                lo, hi = _wilson(v, n_ep)
+                xx = x - 0.3 + 0.6 * (j * len(final) + t + 0.5) / (len(runs) * len(final))
+                ax.errorbar(xx, v, yerr=[[v - lo], [hi - v]], fmt="o", ms=2, lw=0.6, color=f"C{t}")
+    ax.set_xticks(xs)
+    ax.set_xticklabels(names, rotation=60, ha="right", fontsize=8)
+    ax.set_ylabel("success after the last task")
+    ax.set_title(f"per run and task (colour), Wilson 95 % interval, n = {n_ep} episodes", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out_dir / "final_success.png", dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+    if summary["study"] == "buffer_sweep":
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        for method in ("random", "anchor20"):
+            pts = [(float(budget_of(n)), conds[n]["metrics"].get("nbt")) for n in names if n.startswith(method + "@")]
+            pts = [(b, e) for b, e in pts if e]
+            if pts:
+                ax.errorbar(
+                    [b for b, _ in pts],
+                    [e["per_task"]["mean"] for _, e in pts],
+                    yerr=[e["per_task"]["sem"] or 0 for _, e in pts],
+                    marker="o",
+                    capsize=3,
+                    label=f"{method} (per-task SEM)",
+                )
+        ax.set_xscale("log")
+        ax.set_xlabel("buffer (fraction of past data)")
+        ax.set_ylabel("NBT")
+        ax.legend()
+        fig.tight_layout()
+        fig.savefig(out_dir / "sweep_nbt.png", dpi=120, bbox_inches="tight")
+        plt.close(fig)
+
+
+def _num(x) -> float:
+    if x is None:
+        return float("nan")
+    if isinstance(x, str):
+        return float(x)  # "inf" / "-inf"
+    return float(x)
+
+
+def _budget_key(b: str) -> tuple[int, float]:
+    if b == "none":
+        return (0, 0.0)
+    if b.endswith("fr"):
+        return (1, float(b[:-2]))
+    return (2, float(b))
 
 
 def _cpu_model() -> str:
@@ -351,73 +857,140 @@ def _run_wall(log: Path | None) -> float | None:
     return (t[1] - t[0]).total_seconds()
 
 
+# --------------------------------------------------------------------------------------------------------
+# page
+# --------------------------------------------------------------------------------------------------------
+def _cell(e: dict | None) -> str:
+    if not e or e["per_run"]["mean"] is None:
+        return "–"
+
+    def sem(x):
+        return "–" if x["sem"] is None else f"{x['sem']:.3f}"
+
+    return (
+        f"{e['per_run']['mean']:.3f} ± {sem(e['per_task'])} (task, n={e['per_task']['n']}) "
+        f"/ ± {sem(e['per_run'])} (run, n={e['per_run']['n']})"
+    )
+
+
+def _iv(c: dict) -> str:
+    def f(x):
+        return f"{_num(x):+.3f}" if x is not None else "–"
+
+    return f"{f(c['estimate'])} [{f(c['low'])}, {f(c['high'])}]"
+
+
 def format_markdown(summary: dict) -> str:
-    """The results page: table, per-run matrices, command, machine. The reading is written by hand."""
-
-    def cell(s, k):
-        v = s.get(k)
-        return "–" if not v or v.get("mean") is None else f"{v['mean']:.3f} ± {v['sem']:.3f}"
-
+    """The results page: settings, table with both SEMs, paired comparisons with readings, matrices."""
+    st = summary["settings"]
+    fwt = summary.get("fwt_reached")
     lines = [
-        f"# {summary['study']} on {summary['suite']} ({summary['scale']} scale)",
+        f"# {summary['study']} on {summary['suite']} ({summary['scale']} scale, {summary['conditioning']} conditioning)",
         "",
         f"Command: `{summary['command']}`  ",
         *([f"Runs trained by: {summary['produced_by']}  "] if summary.get("produced_by") else []),
-        f"Machine: {summary['machine']}; one torch thread per run, two runs side by side.  ",
-        f"Settings: {json.dumps({k: v for k, v in summary['settings'].items() if k != 'policy'})}; "
-        f"policy flags `{' '.join(summary['policy_flags'])}`.  ",
-        f"Task-conflict pairs (RandER's largest mean Δ over the orders): {summary['conflict_pairs']}",
+        f"Machine: {summary['machine']}; one torch thread per run.  ",
+        f"Settings: {st['steps']} steps/task, {st['episodes']} demos/task, batch {st['batch_size']}, "
+        f"**{st['eval_episodes']} evaluation episodes per matrix entry**, {len(st['orders'])} task orders, "
+        f"seeds {st['seeds']}; reference RandER seeds {st['reference_seeds']}; policy flags "
+        f"`{' '.join(summary['policy_flags'])}`.  ",
+        "FWT reached by sequential fine-tuning: "
+        + (f"{fwt['mean']:.3f} (n={fwt['n']} runs)" if fwt and fwt["mean"] is not None else "not measured here")
+        + "  ",
+        *(f"Note: {n}  " for n in summary["notes"]),
         "",
-        "Mean ± SEM over task orders. NBT: forgetting (lower is better); AUC, FWT: higher is better; conflict "
-        "NBT: mean Δ over the conflict pairs; anchor conc.: share of pi^{n-1}'s top-10 % anchors in the buffer.",
+        "## Task-conflict pairs (chosen on the reference runs only)",
         "",
-        "| condition | runs | FWT | NBT | AUC | conflict NBT | anchor conc. |",
-        "|---|---|---|---|---|---|---|",
+    ]
+    if not summary["conflict_pairs"]:
+        lines.append("No reference run has finished: no conflict pairs, no conflict NBT yet.")
+    for b, cp in summary["conflict_pairs"].items():
+        flag = (
+            f" (only {cp['n_available']} pairs exist: all used, fewer than the paper's {cp['n_requested']})"
+            if cp["fewer_than_requested"]
+            else ""
+        )
+        pairs = ", ".join(
+            f"{a} ← {n} ({d:.2f})" if d is not None else f"{a} ← {n}"
+            for (a, n), d in zip(cp["pairs"], cp["reference_mean_delta"])
+        )
+        lines.append(f"* budget {b}: {pairs}{flag}; from {len(cp['reference_runs'])} reference runs")
+    lines += [
+        "",
+        "## Results",
+        "",
+        "Mean over runs; ± per-task SEM (the paper's error bars: per-task values pooled over all runs) and "
+        "± per-run SEM (one value per run), each with its n. NBT, conflict NBT: forgetting (lower is better); "
+        "AUC, FWT, final (average success after the last task): higher is better. Anchor concentration: "
+        "share of the top-10 % anchors of a mining pass in the buffer (the independent pass is the one that "
+        "is not true by construction).",
+        "",
+        "| condition | runs | FWT | NBT | AUC | final | conflict NBT | conc. (indep.) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, s in summary["conditions"].items():
+        m = s["metrics"]
         lines.append(
-            f"| {name} | {s['n_runs']} | {cell(s, 'fwt')} | {cell(s, 'nbt')} | {cell(s, 'auc')} | "
-            f"{cell(s, 'conflict_nbt')} | {cell(s, 'anchor_concentration')} |"
+            f"| {name} | {s['n_runs']} | {_cell(m.get('fwt'))} | {_cell(m.get('nbt'))} | {_cell(m.get('auc'))} | "
+            f"{_cell(m.get('final'))} | {_cell(m.get('conflict_nbt'))} | "
+            f"{_cell(m.get('anchor_concentration_independent'))} |"
         )
     lines += [
         "",
         "![comparison](comparison.png)",
         "",
-        "## Success matrices (c[i][j]: task i after task j)",
+        "## Paired comparisons",
+        "",
+        f"a − b over runs with the same order and seed; 95 % {st['pair_method']} interval on the mean paired "
+        "difference. \"effect\" only where the interval excludes zero.",
+        "",
+        "| metric | a | b | pairs | a − b [95 % interval] | reading |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in summary["comparisons"]:
+        lines.append(f"| {c['metric']} | {c['a']} | {c['b']} | {c['n']} | {_iv(c)} | {c['reading']} |")
+    if summary["comparisons"]:
+        lines += ["", "![paired](paired.png)"]
+    fv = summary.get("forecast_validation")
+    lines += ["", "## Forgetting forecast", ""]
+    if fv:
+        sp = fv["spearman"]
+        lines.append(
+            f"Spearman between the mining reports' forecast and the measured Δ(i, n) = c[i, n−1] − c[i, n], "
+            f"over {fv['n_points']} (old task, boundary) points of all scored runs: ρ = {_num(sp['estimate']):.2f} "
+            f"[{_num(sp['low']):.2f}, {_num(sp['high']):.2f}] (95 % bootstrap); aim ≥ {fv['target']}."
+        )
+    else:
+        lines.append("No scored run has a forecast in its mining reports.")
+    lines += [
+        "",
+        "![final success](final_success.png)",
+        "",
+        "## Success matrices (c[i][j]: task i after task j; each entry ± its Wilson 95 % interval in summary.json)",
         "",
     ]
     for name, s in summary["conditions"].items():
         for r in s["per_run"]:
             wall = f", {r['wall_s']:.0f} s wall" if r.get("wall_s") else ""
             rows = "; ".join(
-                "[" + ", ".join("–" if v is None or v != v else f"{v:.2f}" for v in row) + "]"
-                for row in r["success_matrix"]
+                "[" + ", ".join("–" if v is None else f"{v:.2f}" for v in row) + "]" for row in r["success_matrix"]
             )
-            lines.append(
-                f"* **{name}**, order {[t.split(' the block ')[-1] for t in r['tasks']]}{wall}: {rows}"
-            )
-    lines += ["", "## Reading", "", "(written by hand below, from the numbers above)", ""]
+            lines.append(f"* **{name}**, order {r['order']}, seed {r['seed']}{wall}: {rows}")
+    lines += ["", "## Reading", "", "(written by hand in reading.md, from the numbers above)", ""]
     return "\n".join(lines)
 
 
-def _nan_none(x):
-    return None if isinstance(x, float) and np.isnan(x) else str(x)
-
-
 def format_summary(summary: dict) -> str:
-    lines = [
-        f"{summary['study']} on {summary['suite']} ({summary['scale']}); conflict pairs: {summary['conflict_pairs']}",
-        f"{'condition':<24}{'runs':>5}{'FWT':>14}{'NBT':>14}{'AUC':>14}{'conflict NBT':>16}",
-    ]
+    lines = [f"{summary['study']} on {summary['suite']} ({summary['scale']}); conflict pairs: "
+             f"{ {b: cp['pairs'] for b, cp in summary['conflict_pairs'].items()} }"]
     for name, s in summary["conditions"].items():
-
-        def cell(k, w=14, s=s):
-            v = s.get(k)
-            return f"{'-':>{w}}" if not v else f"{v['mean']:>{w - 7}.3f}±{v['sem']:.3f}"
-
-        lines.append(
-            f"{name:<24}{s['n_runs']:>5}{cell('fwt')}{cell('nbt')}{cell('auc')}{cell('conflict_nbt', 16)}"
+        m = s["metrics"]
+        cells = " ".join(
+            f"{k}={m[k]['per_run']['mean']:.3f}" for k in ("fwt", "nbt", "auc", "final", "conflict_nbt") if k in m
         )
+        lines.append(f"{name:<24} runs={s['n_runs']:<3} {cells}")
+    for c in summary["comparisons"]:
+        lines.append(f"  {c['metric']}: {c['a']} - {c['b']} = {_iv(c)} -> {reading((_num(c['low']), _num(c['high'])))}")
     return "\n".join(lines)
 
 

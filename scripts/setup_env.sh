@@ -63,7 +63,14 @@ PIP() { "$VENV/bin/python" -m pip "$@" 2> >(grep -v "is ignored: it is neither a
 
 build_wheel() {
   rm -rf "$VENV/wheel"
-  PIP wheel -q --no-deps -w "$VENV/wheel" . >/dev/null
+  # pip builds the wheel in the source tree (build/, *.egg-info): one build at a time across releases.
+  mkdir -p .venvs
+  if command -v flock >/dev/null 2>&1; then
+    flock .venvs/.wheel-build.lock "$VENV/bin/python" -m pip wheel -q --no-deps -w "$VENV/wheel" . \
+      > /dev/null 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2)
+  else
+    PIP wheel -q --no-deps -w "$VENV/wheel" . >/dev/null
+  fi
   WHEEL="$(ls "$VENV"/wheel/lerobot_policy_anchors-*.whl)"
   log "built $(basename "$WHEEL")"
 }

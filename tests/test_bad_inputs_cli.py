@@ -1,20 +1,35 @@
-"""A user's mistakes in ``lerobot-anchors-generate`` and ``lerobot-anchors-buffer``: refused cleanly.
+"""A user's mistakes in ``lerobot-continual-train``, ``lerobot-anchors-generate`` and
+``lerobot-anchors-buffer``: refused cleanly, before any work.
 
 Every case asserts the exit code (2: usage / config, 1: the work failed), one ``<prog>: ...`` line that
-names the flag or file and the allowed values or the fix, no traceback, and that nothing was written.
-The cases call the wrapped ``main(argv)`` in-process (fast); one subprocess test per exit-code contract
-checks the installed console scripts end to end. The train CLI's cases live with the trainer tests.
+names the flag or file and the allowed values or the fix, no traceback, that nothing was written, and that
+no training step began: the module's autouse harness sets ``LEROBOT_ANCHORS_CRASH_AT=step:1`` (the fault
+hook at the end of a run's first training step) and turns that hook's ``os._exit`` into a recorded failure
+in-process, and into exit code 17 in a subprocess, so a bad input that would train fails its test
+visibly (``test_the_harness_catches_a_run_that_trains`` shows it does). The cases call the wrapped
+``main`` in-process (fast); one subprocess test per exit-code contract checks the installed console
+scripts end to end.
 """
 
 from __future__ import annotations
 
 import errno
 import json
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_clean_error, cli_env, make_lowdim_dataset, run_cli, tree_listing
+from conftest import (
+    TINY_POLICY,
+    TINY_TASKS,
+    assert_clean_error,
+    cli_env,
+    make_lowdim_dataset,
+    run_cli,
+    tree_listing,
+)
 
 from lerobot_anchors.cli import buffer as buffer_cli
 from lerobot_anchors.cli import generate as generate_cli
@@ -27,8 +42,38 @@ from lerobot_anchors.cli.errors import (
     describe,
     redact,
 )
+from lerobot_anchors.train.state import CRASH_ENV
 
 UNWRITABLE = "/sys/lerobot_anchors_test/out"  # /sys refuses new entries, even for root
+FIRST_STEP = "step:1"  # the fault hook at the end of a run's first training step (train/steps.py)
+CRASH_RC = 17  # what that hook exits with in a subprocess
+
+
+class TrainingStepBegan(BaseException):
+    """Raised in-process by the harness where a run's first training step ends (never caught as an error)."""
+
+
+@pytest.fixture(autouse=True)
+def kill_if_training_starts(monkeypatch):
+    """Every test of this module: a run that reaches its first training step is stopped and the test fails.
+
+    Subprocesses inherit ``LEROBOT_ANCHORS_CRASH_AT=step:1`` and exit 17 there; in-process, the hook's
+    ``os._exit`` is replaced by one that records the step and raises :class:`TrainingStepBegan`.
+    """
+    began: list[int] = []
+    real_exit, pid = os._exit, os.getpid()
+
+    def _exit(code: int) -> None:
+        if os.getpid() != pid or os.environ.get(CRASH_ENV) != FIRST_STEP:  # e.g. a forked worker ending
+            real_exit(code)
+        began.append(code)
+        raise TrainingStepBegan(f"{CRASH_ENV}={FIRST_STEP}: the run's first training step began")
+
+    monkeypatch.setenv(CRASH_ENV, FIRST_STEP)
+    monkeypatch.setattr(os, "_exit", _exit)
+    yield began
+    if began:
+        pytest.fail("a bad input was not refused: the run's first training step began")
 
 
 @pytest.fixture()
@@ -239,6 +284,159 @@ BUFFER_CASES = {
 }
 
 
+# ---- lerobot-continual-train (= lerobot-train --continual.*) ------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def train_data(tmp_path_factory) -> dict[str, tuple[str, Path]]:
+    """Two tiny real datasets: a good one and one with a NaN at episode 2, frame 7 of observation.state."""
+    base = tmp_path_factory.mktemp("train_bad")
+    make_lowdim_dataset(base / "ok", repo_id="local/bad_ok", episodes_per_task=2, length=20)
+    make_lowdim_dataset(base / "nan", repo_id="local/bad_nan", episodes_per_task=2, length=20, nan_at=(2, 7))
+    return {"ok": ("local/bad_ok", base / "ok"), "nan": ("local/bad_nan", base / "nan")}
+
+
+def _train(W: Path, D: dict, *extra: str, data: str = "ok") -> list[str]:
+    """A valid tiny 2-task run (it would train: see the harness test), then the bad flags (last wins)."""
+    repo_id, root = D[data]
+    return [
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        *TINY_POLICY,
+        f"--continual.tasks=[{TINY_TASKS[0]},{TINY_TASKS[1]}]",
+        "--continual.eval.enable=false",
+        "--continual.sampler=random",
+        "--continual.steps_per_task=2",
+        "--batch_size=4",
+        "--log_freq=0",
+        f"--output_dir={W / 'run'}",
+        *extra,
+    ]
+
+
+# (argv builder, exit code, needles in the error line). ``W`` is the work dir, ``D`` the datasets.
+TRAIN_CASES = {
+    "unknown_sampler": (
+        lambda W, D: _train(W, D, "--continual.sampler=bogus"),
+        2,
+        ["--continual.sampler='bogus'", "anchor"],
+    ),
+    "nan_share": (lambda W, D: _train(W, D, "--continual.replay_share=nan"), 2, ["replay_share", "not a number"]),
+    "negative_budget": (
+        lambda W, D: _train(W, D, "--continual.buffer.budget=-3"),
+        2,
+        ["--continual.buffer.budget=-3", ">= 0"],
+    ),
+    "unknown_task": (
+        lambda W, D: _train(W, D, f"--continual.tasks=[{TINY_TASKS[0]},fly to the moon]"),
+        2,
+        ["fly to the moon", TINY_TASKS[1]],
+    ),
+    "other_strategys_option": (
+        lambda W, D: _train(W, D, "--continual.sampler=anchor", "--continual.mir.candidates=7"),
+        2,
+        ["--continual.mir.candidates set"],
+    ),
+    "sampler_needs_an_adapter": (
+        lambda W, D: [
+            *[a for a in _train(W, D, "--continual.sampler=anchor") if not a.startswith("--policy.")],
+            "--policy.type=act",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+        ],
+        2,
+        ["--continual.sampler=anchor", "supported policy types", "diffusion"],
+    ),
+    "budget_larger_than_the_past": (
+        lambda W, D: _train(W, D, "--continual.buffer.unit=frames", "--continual.buffer.budget=100000"),
+        2,
+        ["boundary before task 1"],
+    ),
+    "source_without_effect": (
+        lambda W, D: _train(W, D, "--continual.sampler=none", f"--continual.buffer.source={W / 'existing'}"),
+        2,
+        ["--continual.buffer.source", "has no effect with --continual.sampler=none"],
+    ),
+    "zero_budget_replay": (lambda W, D: _train(W, D, "--continual.buffer.budget=0"), 2, ["replays nothing"]),
+    "all_episodes_held_out": (
+        lambda W, D: _train(W, D, "--continual.heldout_episodes=2"),
+        2,
+        ["--continual.heldout_episodes", "would leave no training episode"],
+    ),
+    "negative_order_seed": (lambda W, D: _train(W, D, "--continual.order_seed=-1"), 2, ["order_seed=-1"]),
+    "eval_without_env": (
+        lambda W, D: _train(W, D, "--continual.eval.enable=true"),
+        2,
+        ["--continual.eval.enable", "--env.type"],
+    ),
+    "resume_of_nothing": (
+        lambda W, D: [*_train(W, D, "--resume=true"), f"--output_dir={W / 'nothing_here'}"],
+        2,
+        ["holds no continual run to resume"],
+    ),
+    "nan_in_the_data": (
+        lambda W, D: _train(W, D, data="nan"),
+        2,
+        ["local/bad_nan", "'observation.state' holds NaN at episode 2, frame 7"],
+    ),
+    "mining_memory_limit": (
+        lambda W, D: _train(W, D, "--continual.sampler=anchor", "--continual.miner.memory_limit_gb=1e-6"),
+        2,
+        ["--continual.miner.memory_limit_gb"],
+    ),
+}
+
+
+def train_main(argv: list[str]) -> int:
+    """``lerobot-continual-train`` in-process: the console script's ``main`` with ``sys.argv`` set.
+
+    The root logger's handlers and level are restored afterwards: LeRobot's set-up adds a handler bound
+    to this test's (captured) stderr, which would print logging errors into the next test's.
+    """
+    import logging
+    from unittest import mock
+
+    from lerobot_anchors.cli import train as train_cli
+
+    root = logging.getLogger()
+    handlers, level = root.handlers[:], root.level
+    logging.disable(logging.INFO)  # draccus logs every field it parses at DEBUG: seconds per case
+    try:
+        with mock.patch.object(sys, "argv", ["lerobot-continual-train", *argv]):
+            train_cli.main()
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else 1
+    finally:
+        logging.disable(logging.NOTSET)
+        for h in root.handlers[:]:
+            if h not in handlers:
+                root.removeHandler(h)
+        root.setLevel(level)
+    return 0
+
+
+@pytest.mark.parametrize("name", sorted(TRAIN_CASES))
+def test_train_cli_refuses(name, workdir, train_data, capsys):
+    build, code, needles = TRAIN_CASES[name]
+    before = tree_listing(workdir)
+    rc = train_main(build(workdir, train_data))
+    assert_clean_error(rc, capsys.readouterr().err, code, *needles)
+    assert tree_listing(workdir) == before, "a refused command wrote something"
+
+
+def test_the_harness_catches_a_run_that_trains(workdir, train_data, capsys, kill_if_training_starts):
+    """The valid base command of the train cases does reach a training step, and the harness stops it."""
+    rc = train_main(_train(workdir, train_data))
+    assert kill_if_training_starts == [CRASH_RC] and rc != 0, capsys.readouterr().err[-3000:]
+    kill_if_training_starts.clear()  # expected here: do not fail the teardown
+
+
+def test_total_bad_input_count():
+    """The issue asks for at least 30 bad inputs across the three CLIs."""
+    counts = {"train": len(TRAIN_CASES), "generate": len(GENERATE_CASES), "buffer": len(BUFFER_CASES)}
+    assert sum(counts.values()) >= 30 and min(counts.values()) >= 10, counts
+
+
 def _check_case(main, case, workdir: Path, run_dir: Path, capsys) -> None:
     build, code, needles = case
     before = tree_listing(workdir)
@@ -324,6 +522,15 @@ def test_runtime_error_exit_code_1_subprocess(tmp_path):
         timeout=120,
     )
     assert_clean_error(res.returncode, res.stderr, EXIT_FAILURE, "offline", "me/never_downloaded_buffer")
+
+
+def test_train_refusal_exit_code_2_subprocess(tmp_path, train_data):
+    """Through the installed console script, with the harness's crash point inherited: the NaN data is
+    refused (exit 2) after the metadata is read, the latest pre-training check, and no step begins (17)."""
+    res = run_cli("lerobot-continual-train", *_train(tmp_path, train_data, data="nan"), timeout=300)
+    assert res.returncode != CRASH_RC, "the run began training"
+    assert_clean_error(res.returncode, res.stderr, EXIT_USAGE, "'observation.state' holds NaN at episode 2")
+    assert tree_listing(tmp_path) == []
 
 
 # ---- --help documents every field -------------------------------------------------------------------

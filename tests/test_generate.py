@@ -93,6 +93,9 @@ def test_bad_arguments(tmp_path):
         generate_dataset(suite, TASKS, episodes_per_task=1, repo_id=REPO, root=tmp_path)
     with pytest.raises(GenerationError, match="episodes_per_task"):
         generate_dataset(suite, TASKS, episodes_per_task=0, repo_id=REPO, root=tmp_path / "y")
+    with pytest.raises(GenerationError, match="obs_type='pixels_agent_pos'"):  # state-only: no camera
+        generate_dataset(suite, TASKS, episodes_per_task=1, repo_id=REPO, root=tmp_path / "z", video=True)
+    assert not (tmp_path / "z").exists()
 
 
 def test_cli(tmp_path, capsys):
@@ -102,6 +105,8 @@ def test_cli(tmp_path, capsys):
     assert "allowed: push_left,push_right" in capsys.readouterr().err
     assert generate_main(["--tasks=[push_left]", "--vocabulary=[push_right]"]) == 2
     assert "not in --vocabulary" in capsys.readouterr().err
+    assert generate_main(["--video=true", f"--root={tmp_path / 'v'}"]) == 2  # no camera to encode
+    assert '"obs_type": "pixels_agent_pos"' in capsys.readouterr().err
     assert not (tmp_path / "a").exists()  # nothing was written before validation passed
     code = generate_main(
         ["--suite=fetch_goals", "--tasks=[lift_center]", "--vocabulary=[push_left,lift_center]",

@@ -215,3 +215,22 @@ def test_validation_errors() -> None:
         top_conflict_pairs([])
     with pytest.raises(ValueError, match="positive int"):
         top_conflict_pairs([(C1, ORDER1)], n=0)
+
+
+def test_heldout_loss_metrics_mirror_nbt_with_a_loss_sign():
+    from lerobot_anchors.eval.metrics import heldout_loss_metrics
+
+    nan = float("nan")
+    loss = [[0.2, 0.5, 0.8], [nan, 0.1, 0.4], [nan, nan, 0.3]]
+    m = heldout_loss_metrics(loss, ["a", "b", "c"])
+    # task a: mean(0.5 - 0.2, 0.8 - 0.2) = 0.45; task b: 0.4 - 0.1 = 0.3
+    assert m["loss_nbt_per_task"] == pytest.approx([0.45, 0.3])
+    assert m["loss_nbt"] == pytest.approx(0.375)
+    assert m["diag_loss_per_task"] == pytest.approx([0.2, 0.1, 0.3])
+    assert m["final_loss_per_task"] == pytest.approx([0.8, 0.4, 0.3])
+    assert m["loss_matrix"][1][0] is None
+    with pytest.raises(ValueError, match="diagonal"):
+        heldout_loss_metrics([[nan, 0.1], [nan, 0.2]], ["a", "b"])
+    with pytest.raises(ValueError, match=">= 0"):
+        heldout_loss_metrics([[0.1, -1.0], [nan, 0.2]], ["a", "b"])
+    assert heldout_loss_metrics([[0.3]], ["a"])["loss_nbt"] is None

@@ -98,3 +98,13 @@ def test_comparison_and_sweep(tmp_path: Path) -> None:
     _assert_png(out, tmp_path / "sweep.png")
     with pytest.raises(ValueError, match="one value per x"):
         plot_sweep(x, {"bad": ([0.1], [0.0])}, tmp_path / "s2.png", "x", "y")
+
+
+def test_loss_matrix_plot_is_written(tmp_path):
+    from lerobot_anchors.eval.plots import plot_loss_matrix
+
+    nan = float("nan")
+    path = plot_loss_matrix([[0.2, 1.7], [nan, 0.1]], ["a", "b"], tmp_path / "loss.png")
+    assert path.stat().st_size > 0
+    with pytest.raises(ValueError, match="square"):
+        plot_loss_matrix([[0.2, 1.7]], ["a"], tmp_path / "bad.png")

@@ -7,12 +7,15 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from conftest import TINY_POLICY, TINY_TASKS, make_lowdim_dataset
 
 from lerobot_anchors.errors import ContinualConfigError, DataError, NonFiniteError, RunStateError
 from lerobot_anchors.train.state import (
     CKPT_STATE_FILE,
+    CRASH_ENV,
+    SIGNAL_ENV,
     RunState,
     check_resume_config,
     config_differences,
@@ -51,6 +54,21 @@ def test_config_differences_ignore_safe_fields_and_list_the_rest():
     diffs = config_differences(saved, new)
     assert [d[0] for d in diffs] == ["continual.sampler", "continual.steps_per_task"]
     assert diffs[0][1:] == ("anchor", "random")
+
+
+def test_a_field_added_by_a_newer_plugin_at_its_default_is_not_a_difference():
+    """Upgrading the plugin between a kill and its resume: a new field left at its default changes nothing."""
+    from lerobot_anchors.train.state import _continual_defaults
+
+    defaults = _continual_defaults()
+    saved = {"continual": {"sampler": "anchor", "miner": {"k": 10}}}
+    at_default = {"continual": {"sampler": "anchor", "miner": {"k": 10, "independent_concentration": False}}}
+    assert config_differences(saved, at_default, defaults=defaults) == []
+    changed = {"continual": {"sampler": "anchor", "miner": {"k": 10, "independent_concentration": True}}}
+    assert config_differences(saved, changed, defaults=defaults) == [
+        ("continual.miner.independent_concentration", "<absent>", True)
+    ]
+    assert config_differences(saved, at_default) != []  # without defaults, any absent field differs
 
 
 def _write_run(out: Path, cfg) -> None:
@@ -158,42 +176,185 @@ def test_a_non_finite_loss_stops_the_step_with_its_place():
         check_finite_step(t, 1, 3, 7, [1, 2])
 
 
-# ---- everything checked before training -------------------------------------------------------------
+# ---- everything checked before training: the run-level cases (budget per boundary, flags without
+# effect, held-out episodes, order_seed, mining memory, NaN data) run through the real CLI in
+# tests/test_bad_inputs_cli.py::TRAIN_CASES, under the harness that fails a run whose first step begins.
 
 
-@pytest.mark.parametrize(
-    "extra,needle",
-    [
-        (["--continual.buffer.unit=frames", "--continual.buffer.budget=100000"], "boundary before task 1"),
-        (["--continual.sampler=none", "--continual.buffer.source=/nonexistent"], "has no effect with --continual.sampler=none"),
-        (["--continual.buffer.budget=0"], "replays nothing"),
-        (["--continual.heldout_episodes=4"], "would leave no training episode"),
-        (["--continual.order_seed=-1"], "order_seed=-1"),
-    ],
-)
-def test_run_level_problems_are_refused_before_any_weight(tiny_dataset, tmp_path, extra, needle):
-    from lerobot_anchors.train.context import build_context
-    from lerobot_anchors.train.entry import prepare_config
+# ---- fault injection end to end: a kill at every point, resumed, equals the uninterrupted run -----------
+#
+# One uninterrupted run (module fixture) and one faulted run killed at each point in turn, every kill
+# resumed by the next command, so each point costs one short process. Tiny sizes: 2 fetch_goals tasks x 4
+# steps, 1 eval episode per task. The tiny policy succeeds 0 of 1 episode here, so the success matrices
+# compare zeros; non-zero success needs hundreds of steps per task (docs/reliability.md, measured there).
 
-    cfg = parse([*args_for(tiny_dataset, tmp_path / "run"), *extra])  # later flags override earlier ones
-    with pytest.raises(ContinualConfigError) as err:
-        prepare_config(cfg)
-        build_context(cfg)
-    assert needle in str(err.value)
-    assert not (tmp_path / "run" / "checkpoints").exists()
+FAULT_TASKS = ["push the block to the left", "push the block to the right"]
+FAULT_SHORT = "push_left,push_right,push_far"  # the dataset's whole vocabulary: the one-hot width
+CRASH_RC = 17  # maybe_crash's os._exit code: nothing of the run's own cleanup ran
 
 
-def test_mining_memory_limit_is_checked_before_training(tiny_dataset, tmp_path):
-    from lerobot_anchors.anchors.memory import MiningMemoryError
-    from lerobot_anchors.train.context import build_context
-    from lerobot_anchors.train.entry import exit_code_and_message, prepare_config
+def fault_args(dataset, out: Path, *extra: str) -> list[str]:
+    repo_id, root = dataset
+    return [
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        *TINY_POLICY,
+        "--env.type=fetch_goals",
+        f"--env.task={FAULT_SHORT}",
+        "--continual.sampler=anchor",
+        f"--continual.tasks=[{','.join(FAULT_TASKS)}]",
+        "--continual.steps_per_task=4",
+        "--continual.save_freq=2",
+        "--continual.eval.n_episodes=1",
+        "--continual.eval.batch_size=1",
+        "--continual.buffer.budget=0.3",
+        "--continual.miner.k=3",
+        "--batch_size=8",
+        "--log_freq=0",
+        "--seed=7",
+        f"--output_dir={out}",
+        *extra,
+    ]
 
-    cfg = parse(
-        [*args_for(tiny_dataset, tmp_path / "run"), "--continual.sampler=anchor", "--continual.miner.memory_limit_gb=1e-6"]
+
+# ``lerobot-continual-train`` with huggingface_hub routed to the loopback hub of tests/test_push.py.
+def _train_driver() -> str:
+    from test_push import DRIVER
+
+    head, sep, _ = DRIVER.partition("from lerobot_anchors.cli.buffer import main")
+    port = 'PORT = int(os.environ["FAKE_HUB_PORT"])'
+    assert sep and port in head, "tests/test_push.py's DRIVER changed: update _train_driver"
+    # Without a hub (the uninterrupted run) the routing points at the closed discard port.
+    head = head.replace(port, 'PORT = int(os.environ.get("FAKE_HUB_PORT", "9"))')
+    return head + "from lerobot_anchors.cli.train import main\n\nmain()\n"
+
+
+def _fault_env(tmp: Path, hub=None, **points: str) -> dict[str, str]:
+    import os
+
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_MODE": "disabled",
+           "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    env.pop(CRASH_ENV, None)
+    env.pop(SIGNAL_ENV, None)
+    if hub is not None:  # the push tests of test_push.py: loopback only, every proxy a closed port
+        dead = "http://127.0.0.1:9"
+        env.pop("HF_HUB_OFFLINE")
+        env.update(
+            HF_ENDPOINT=hub.url, HF_TOKEN="hf_fake_token_for_tests", HF_HUB_DISABLE_TELEMETRY="1",
+            HF_HUB_DISABLE_XET="1", HF_HOME=str(tmp / "hf_home"), FAKE_HUB_PORT=str(hub.port),
+            HTTPS_PROXY=dead, HTTP_PROXY=dead, ALL_PROXY=dead, NO_PROXY="127.0.0.1,localhost",
+        )  # fmt: skip
+    if "crash" in points:
+        env[CRASH_ENV] = points["crash"]
+    if "signal" in points:
+        env[SIGNAL_ENV] = points["signal"]
+    return env
+
+
+def _train(tmp: Path, args: list[str], env: dict[str, str]):
+    import subprocess
+    import sys
+
+    driver = tmp / "train_driver.py"
+    if not driver.exists():
+        driver.write_text(_train_driver())
+    return subprocess.run([sys.executable, str(driver), *args], env=env, capture_output=True, text=True, timeout=900)
+
+
+def _outcome(out: Path) -> dict:
+    """What must not depend on faults: success and loss matrices, every boundary's manifest, final weights."""
+    import hashlib
+
+    from lerobot_anchors.samplers import BufferManifest
+
+    cdir = out / "continual"
+    tasks = sorted((cdir / "tasks").iterdir())
+    weights = out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"
+    return {
+        "success": json.loads((cdir / "success_matrix.json").read_text())["matrix"],
+        "loss": np.array(json.loads((cdir / "loss_matrix.json").read_text())["matrix"], dtype=float),
+        "manifests": [BufferManifest.load(d / "buffer_manifest.json") for d in tasks],
+        "weights": hashlib.sha256(weights.read_bytes()).hexdigest(),
+        "metrics_complete": json.loads((cdir / "metrics.json").read_text())["complete"],
+    }
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(fetch_dataset, tmp_path_factory) -> dict:
+    """The reference: the same run, never interrupted, no push (pushing is resume-safe: no effect on results)."""
+    tmp = tmp_path_factory.mktemp("uninterrupted")
+    res = _train(tmp, fault_args(fetch_dataset, tmp / "run"), _fault_env(tmp))
+    assert res.returncode == 0, res.stderr[-4000:]
+    return _outcome(tmp / "run")
+
+
+@pytest.mark.slow
+def test_kill_at_every_point_then_resume_equals_the_uninterrupted_run(fetch_dataset, uninterrupted, tmp_path):
+    """Killed (SIGKILL-like ``os._exit``) before the first checkpoint, mid-task between ``save_freq``
+    checkpoints, after mining a boundary, between a buffer's export and its upload, with the hub down,
+    by a real SIGTERM mid-task and during an evaluation; each command resumes the previous one."""
+    from test_push import FakeHub
+
+    from lerobot_anchors.train.buffers import PUSHED_FILE
+
+    out = tmp_path / "run"
+    args = fault_args(
+        fetch_dataset, out, "--continual.buffer.push_to_hub=true", "--continual.buffer.push_repo_prefix=me/faults"
     )
-    prepare_config(cfg)
-    with pytest.raises(MiningMemoryError) as err:
-        build_context(cfg)
-    code, message = exit_code_and_message(err.value)
-    assert code == 2 and "--continual.miner.memory_limit_gb" in message
-    assert not (tmp_path / "run" / "checkpoints").exists()
+    resume = [*args, "--resume=true"]
+    task1 = out / "continual" / "tasks" / "01_push_the_block_to_the_right"
+    ckpts = out / "checkpoints"
+
+    def check(res, rc: int):
+        assert res.returncode == rc, f"exit {res.returncode}, expected {rc}:\n{res.stderr[-4000:]}"
+        assert "Traceback" not in res.stderr, res.stderr[-4000:]
+
+    with FakeHub() as hub:
+        # 1. Before the first checkpoint (save_freq 2, killed after step 1): nothing to resume weights from.
+        check(_train(tmp_path, args, _fault_env(tmp_path, hub, crash="step:1")), CRASH_RC)
+        assert not ckpts.exists() or not any(p.name.isdigit() for p in ckpts.iterdir())
+        # 2. Mid-task: after step 3 of task 0, one step past the save_freq checkpoint 000002.
+        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="step:3")), CRASH_RC)
+        assert sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) == ["000002"]
+        # 3. Mining boundary 1: mined and built, manifest not yet written.
+        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="mining:1")), CRASH_RC)
+        state = json.loads((out / "continual" / "state.json").read_text())
+        assert state["trained"] == [True, False] and state["evaluated"] == [True, False]
+        assert not (task1 / "buffer_manifest.json").exists()
+        # 4. The buffer push: manifest saved and buffer exported, killed before the upload.
+        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="push:1")), CRASH_RC)
+        assert (task1 / "buffer_manifest.json").exists() and (task1 / "buffer_dataset" / "meta" / "info.json").exists()
+        assert not (task1 / PUSHED_FILE).exists() and not hub.files
+        # 5. The hub is down: the resumed run retries the push, fails cleanly (exit 1) and says how to go on.
+        hub.fail["commit"] = 500
+        res = _train(tmp_path, resume, _fault_env(tmp_path, hub))
+        check(res, 1)
+        assert "me/faults_task01" in res.stderr and "--resume=true" in res.stderr and "HTTP 500" in res.stderr
+        assert "hf_fake_token_for_tests" not in res.stderr + res.stdout
+        assert not (task1 / PUSHED_FILE).exists() and not hub.files
+        hub.fail.clear()
+        # 6. The hub is back: the push is retried and lands; then a real SIGTERM after step 1 of task 1 stops
+        #    at a safe point (a step-exact checkpoint 000005, exit 143).
+        res = _train(tmp_path, resume, _fault_env(tmp_path, hub, signal="step:5"))
+        check(res, 143)
+        assert "stopped at a safe point (task 1" in res.stderr
+        assert (task1 / PUSHED_FILE).exists() and (ckpts / "000005").is_dir()
+        assert {"meta/info.json", "meta/anchors_provenance.json", "README.md"} <= set(hub.files)
+        commits = len(hub.commits)
+        # 7. During task 1's evaluation: rollouts done, results not yet written.
+        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="eval:1")), CRASH_RC)
+        assert json.loads((out / "continual" / "state.json").read_text())["evaluated"] == [True, False]
+        # 8. Resumed to the end; the pushed buffer is not pushed again.
+        res = _train(tmp_path, resume, _fault_env(tmp_path, hub))
+        check(res, 0)
+        assert len(hub.commits) == commits
+
+    got = _outcome(out)
+    assert got["metrics_complete"] is True
+    assert got["success"] == uninterrupted["success"]
+    np.testing.assert_allclose(got["loss"], uninterrupted["loss"], rtol=1e-5)
+    assert len(got["manifests"]) == len(uninterrupted["manifests"]) == 2
+    assert len(got["manifests"][1]) > 0 and "anchor" in set(got["manifests"][1].reasons.tolist())
+    for a, b in zip(uninterrupted["manifests"], got["manifests"]):
+        assert a.equals(b)
+    assert got["weights"] == uninterrupted["weights"]

@@ -88,20 +88,13 @@ def _push(cfg):
 # (how to set it, the flag the message must name, the continual equivalent it must name)
 REFUSED = [
     (_set("steps", 10), "--steps=10", "--continual.steps_per_task"),
-    (_set("save_freq", 7), "--save_freq=7", "--continual.save_freq"),
-    (_set("num_workers", 0), "--num_workers=0", "main process"),
-    (_set("dataset.episodes", [0, 1]), "--dataset.episodes=[0, 1]", "--continual.tasks"),
     (_set("dataset.eval_split", 0.2), "--dataset.eval_split=0.2", "--continual.heldout_episodes"),
     (_set("dataset.streaming", True), "--dataset.streaming=True", "map-style"),
-    (_set("dataset.image_transforms.enable", True), "--dataset.image_transforms.*", "augmentation"),
     (_set("env_eval_freq", 0), "--env_eval_freq=0", "--continual.eval"),
     (_set("eval_steps", 100), "--eval_steps=100", "--continual.eval.heldout_loss"),
     (_set("eval.n_episodes", 3), "--eval.n_episodes=3", "--continual.eval.n_episodes"),
     (_set("save_checkpoint", False), "--save_checkpoint=False", "task end"),
-    (_set("save_checkpoint_to_hub", True), "--save_checkpoint_to_hub=True", "Hub"),
     (_set("cudnn_deterministic", True), "--cudnn_deterministic=True", "cuDNN"),
-    (_peft, "--peft.*", "LoRA"),
-    (_push, "--policy.push_to_hub=True", "--policy.push_to_hub=false"),
     (_set("job.target", "a10g-small"), "--job.target='a10g-small'", "locally"),
 ]
 
@@ -138,30 +131,48 @@ def test_lerobot_07_runtime_groups_are_refused_when_set():
 
 def test_every_problem_is_reported_at_once():
     cfg = _cfg()
-    cfg.steps, cfg.num_workers = 5, 1
+    cfg.steps, cfg.eval_steps = 5, 100
     with pytest.raises(ContinualConfigError) as e:
         sf.check_stock_fields(cfg, argv=[])
-    assert "--steps=5" in str(e.value) and "--num_workers=1" in str(e.value)
+    assert "--steps=5" in str(e.value) and "--eval_steps=100" in str(e.value)
 
 
-def test_imagenet_stats_are_refused_only_for_a_dataset_with_cameras():
+def test_data_flags_are_honoured():
+    """Honoured by the data layer (tests/test_video.py tests what they do), with LeRobot's defaults."""
     cfg = _cfg()
-    assert cfg.dataset.use_imagenet_stats  # LeRobot's default
-    sf.check_stock_fields(cfg, argv=[])  # cameras unknown yet
-    sf.check_stock_fields(cfg, camera_keys=[], argv=[])  # state-only dataset: no effect in stock either
-    with pytest.raises(ContinualConfigError, match="--dataset.use_imagenet_stats=false"):
-        sf.check_stock_fields(cfg, camera_keys=["observation.images.top"], argv=[])
-    cfg.dataset.use_imagenet_stats = False
+    assert cfg.dataset.use_imagenet_stats  # LeRobot's default, now applied to camera datasets as in stock
     sf.check_stock_fields(cfg, camera_keys=["observation.images.top"], argv=[])
+    for apply in (
+        _set("num_workers", 2),
+        _set("dataset.episodes", [0, 1]),
+        _set("dataset.image_transforms.enable", True),
+        _set("prefetch_factor", 4),
+    ):
+        cfg = _cfg()
+        apply(cfg)
+        sf.check_stock_fields(cfg, camera_keys=["observation.images.top"], argv=[])
+    for path in ("num_workers", "dataset.episodes", "dataset.image_transforms.enable", "dataset.use_imagenet_stats"):
+        assert sf.rule_for(path)[1].status == sf.HONOURED, path
 
 
 def test_on_resume_only_the_flags_given_now_are_checked():
     """A resumed config comes from the checkpoint, where the trainer wrote ``steps`` (and 0.7 the topology)."""
     cfg = _cfg()
-    cfg.resume, cfg.steps, cfg.num_workers = True, 3000, 2
+    cfg.resume, cfg.steps, cfg.eval_steps = True, 3000, 100
     sf.check_stock_fields(cfg, argv=["--resume=true", "--config_path=out/checkpoints/last/pretrained_model"])
-    with pytest.raises(ContinualConfigError, match="--num_workers=2"):
-        sf.check_stock_fields(cfg, argv=["--resume=true", "--num_workers=2"])
+    with pytest.raises(ContinualConfigError, match="--eval_steps=100"):
+        sf.check_stock_fields(cfg, argv=["--resume=true", "--eval_steps=100"])
+
+
+def test_peft_push_and_save_freq_are_accepted():
+    """Honoured since the trainer implements them (tests/test_stock_flags.py tests what they do)."""
+    for apply in (_peft, _push, _set("save_checkpoint_to_hub", True), _set("save_freq", 7)):
+        cfg = _cfg()
+        apply(cfg)
+        sf.check_stock_fields(cfg, argv=[])
+    for path in ("peft.r", "policy.push_to_hub", "save_checkpoint_to_hub", "policy.repo_id"):
+        assert sf.rule_for(path)[1].status == sf.HONOURED, path
+    assert sf.rule_for("save_freq")[1].status == sf.MAPPED
 
 
 def test_mapped_fields_are_accepted():

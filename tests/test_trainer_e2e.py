@@ -136,71 +136,9 @@ def test_lerobot_train_continual_anchor_end_to_end(fetch_dataset, tmp_path):
     assert ev.returncode == 0, ev.stderr[-3000:]
 
 
-def _final_state(out: Path):
-    c = read(out / "continual" / "success_matrix.json")["matrix"]
-    manifests = [BufferManifest.load(d / "buffer_manifest.json") for d in task_dirs(out)]
-    return c, manifests
-
-
-def test_kill_and_resume_matches_uninterrupted_run(fetch_dataset, tmp_path):
-    extra = ["--continual.save_freq=3"]
-    ref = tmp_path / "ref"
-    res = run([str(BIN / "lerobot-continual-train"), *continual_args(fetch_dataset, ref, extra=extra)])
-    assert res.returncode == 0, res.stderr[-4000:]
-
-    out = tmp_path / "crashy"
-    args = [str(BIN / "lerobot-continual-train"), *continual_args(fetch_dataset, out, extra=extra)]
-    # killed right after task 0 ends (its checkpoint written, evaluation not yet done) ...
-    r1 = run(args, env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "task_end:0"})
-    assert r1.returncode == 17, r1.stderr[-3000:]
-    # ... then in the middle of task 1 (global step 9 = step 3 of task 1) ...
-    r2 = run([*args, "--resume=true"], env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "step:9"})
-    assert r2.returncode == 17, r2.stderr[-3000:]
-    state = read(out / "continual" / "state.json")
-    assert state["trained"] == [True, False, False] and state["evaluated"] == [True, False, False]
-    # ... and finally resumed to the end.
-    r3 = run([*args, "--resume=true"])
-    assert r3.returncode == 0, r3.stderr[-4000:]
-    assert "Resumed weights" in r3.stderr
-
-    c_ref, m_ref = _final_state(ref)
-    c_out, m_out = _final_state(out)
-    assert c_out == c_ref
-    assert len(m_out) == len(m_ref) == 3
-    for a, b in zip(m_ref, m_out):
-        assert a.equals(b)
-    loss_ref = read(ref / "continual" / "loss_matrix.json")["matrix"]
-    loss_out = read(out / "continual" / "loss_matrix.json")["matrix"]
-    np.testing.assert_allclose(np.array(loss_out, dtype=float), np.array(loss_ref, dtype=float), rtol=1e-5)
-    assert _weights_digest(out) == _weights_digest(ref)
-
-    # More fault points on a second copy: killed while mining boundary 1 (mined, manifest not written),
-    # then during task 1's evaluation (rollouts done, results not written), then a real SIGTERM in the
-    # middle of task 2 (a safe stop: checkpoint, exit 143), then resumed to the end.
-    out2 = tmp_path / "faults"
-    args2 = [str(BIN / "lerobot-continual-train"), *continual_args(fetch_dataset, out2, extra=extra)]
-    r = run(args2, env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "mining:1"})
-    assert r.returncode == 17 and not (task_dirs(out2)[1] / "buffer_manifest.json").exists(), r.stderr[-3000:]
-    r = run([*args2, "--resume=true"], env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "eval:1"})
-    assert r.returncode == 17, r.stderr[-3000:]
-    assert read(out2 / "continual" / "state.json")["evaluated"] == [True, False, False]
-    r = run([*args2, "--resume=true"], env={**ENV, "LEROBOT_ANCHORS_SIGNAL_AT": "step:14"})
-    assert r.returncode == 143, r.stderr[-3000:]
-    assert "stopped at a safe point (task 2" in r.stderr and "Traceback" not in r.stderr
-    r = run([*args2, "--resume=true"])
-    assert r.returncode == 0, r.stderr[-4000:]
-    c2, m2 = _final_state(out2)
-    assert c2 == c_ref and all(a.equals(b) for a, b in zip(m_ref, m2))
-    assert _weights_digest(out2) == _weights_digest(ref)
-    # ... and a resume that changes a result-affecting flag is refused, naming it.
-    bad = run([*args2, "--resume=true", "--continual.steps_per_task=5"])
-    assert bad.returncode == 2 and "continual.steps_per_task: 6 -> 5" in bad.stderr, bad.stderr[-2000:]
-
-
-def _weights_digest(out: Path) -> str:
-    import hashlib
-
-    return hashlib.sha256((out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors").read_bytes()).hexdigest()
+# Kill-and-resume at every fault point (before the first checkpoint, mid-task with save_freq, mining, buffer
+# push, SIGTERM, evaluation) is tests/test_reliability.py::test_kill_at_every_point_then_resume_equals_the_
+# uninterrupted_run: one faulted run resumed point by point against one uninterrupted run.
 
 
 def test_two_process_ddp_run_has_rank_identical_manifests(fetch_dataset, tmp_path):
@@ -220,26 +158,6 @@ def test_two_process_ddp_run_has_rank_identical_manifests(fetch_dataset, tmp_pat
         assert [x["rank"] for x in digests] == [0, 1]
         assert digests[0]["sha256"] == digests[1]["sha256"] and digests[0]["n"] == digests[1]["n"]
     assert read(out / "continual" / "metrics.json")["complete"] is True
-
-
-def test_resume_of_a_run_killed_before_its_first_checkpoint(fetch_dataset, tmp_path):
-    out = tmp_path / "early"
-    (out / "continual").mkdir(parents=True)  # what a crash during the first task's set-up leaves
-    res = run(
-        [
-            str(BIN / "lerobot-continual-train"),
-            *continual_args(
-                fetch_dataset,
-                out,
-                n_tasks=1,
-                steps=2,
-                extra=["--continual.eval.enable=false", "--resume=true"],
-            ),
-        ]
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-    assert read(out / "continual" / "state.json")["trained"] == [True]
-    assert (out / "checkpoints" / "last").exists()
 
 
 def test_fixed_er_keeps_earlier_episodes_across_boundaries(fetch_dataset, tmp_path):

@@ -220,7 +220,9 @@ def test_parquet_images_match_lerobot(tmp_path):
     assert frames_in_memory_bytes(ds.meta) == mem.nbytes
 
 
-def test_video_features_are_refused_with_the_fix(tmp_path):
+def test_video_features_are_served_and_sized_like_images(tmp_path):
+    """Video cameras are decoded once (data/video_cache.py) and counted as uint8 in the estimate; the
+    frame-by-frame comparison with LeRobot on a generated video dataset is in tests/test_video.py."""
     features = {
         "observation.state": LOW_DIM["observation.state"],
         "action": LOW_DIM["action"],
@@ -231,11 +233,13 @@ def test_video_features_are_refused_with_the_fix(tmp_path):
         },
     }
     # SVT-AV1 dies (SIGFPE) on tiny frames such as 16x16; 48x64 encodes fine.
-    _write(tmp_path / "vid", features, [4], TASKS[:1], repo_id="local/vid", use_videos=True)
+    _write(tmp_path / "vid", features, [4, 3], TASKS[:1], repo_id="local/vid", use_videos=True)
     ds = _load(tmp_path / "vid", None, repo_id="local/vid")
-    assert not fits_in_memory(ds.meta, limit_bytes=10**12)
-    with pytest.raises(NotImplementedError, match="--continual.in_memory=false"):
-        InMemoryWindowDataset(ds)
+    mem = InMemoryWindowDataset(ds, progress=False)
+    assert frames_in_memory_bytes(ds.meta) == mem.nbytes
+    assert fits_in_memory(ds.meta, limit_bytes=mem.nbytes)
+    assert not fits_in_memory(ds.meta, limit_bytes=mem.nbytes - 1)
+    _assert_same_batch(default_collate([ds[i] for i in range(7)]), mem.get_batch(list(range(7))))
 
 
 def test_concat_offsets_tasks_and_mismatch(root, delta_timestamps, tmp_path):

@@ -201,6 +201,34 @@ def load_training_state(checkpoint_dir: Path, optimizer, scheduler, *, accelerat
     return step, optimizer, scheduler
 
 
+def push_checkpoint_to_hub(checkpoint_dir: Path, repo_id: str, *, private: bool | None = None) -> None:
+    """LeRobot's ``push_checkpoint_to_hub`` (``--save_checkpoint_to_hub``): ``checkpoint_dir`` goes to
+    ``checkpoints/<name>/`` of model repo ``repo_id`` (created if missing), the commit tagged ``<name>``.
+    Same function and signature on 0.6.1 and 0.7.x."""
+    from lerobot.common.train_utils import push_checkpoint_to_hub as _push
+
+    _push(Path(checkpoint_dir), repo_id, private=private)
+
+
+def policy_model_card(policy, cfg, dataset_meta=None):
+    """The model card stock ``lerobot-train`` publishes with a policy (``policy`` is the LeRobot policy, not a
+    PEFT wrapper).
+
+    * LeRobot >= 0.7: the free function ``lerobot.common.train_utils.generate_model_card(model_cfg, cfg=,
+      dataset_meta=)`` (a local ``pretrained_path`` gives no ``base_model``).
+    * LeRobot 0.6.1: the method ``PreTrainedPolicy.generate_model_card(dataset_repo_id, model_type, license,
+      tags, cfg=, dataset_meta=)``.
+    """
+    from lerobot.common import train_utils
+
+    pc = policy.config
+    if hasattr(train_utils, "generate_model_card"):  # LeRobot >= 0.7
+        return train_utils.generate_model_card(pc, cfg=cfg, dataset_meta=dataset_meta)
+    return policy.generate_model_card(
+        cfg.dataset.repo_id, pc.type, pc.license, pc.tags, cfg=cfg, dataset_meta=dataset_meta
+    )
+
+
 # ----------------------------------------------------------------------------------------------------
 # Metrics and experiment tracking
 # ----------------------------------------------------------------------------------------------------

@@ -25,6 +25,8 @@ from lerobot_anchors.checks import check_choice, check_int, check_share
 from lerobot_anchors.errors import ContinualConfigError
 from lerobot_anchors.samplers.budget import BUDGET_UNITS, Budget
 
+VIDEO_CACHES = ("memory", "memmap")  # --continual.video_cache
+
 DISAGREEMENT_THRESHOLDS: tuple[str, ...] = ("heldout", "top_share")
 TASK_CONDITIONINGS: tuple[str, ...] = ("onehot", "language")
 
@@ -96,6 +98,10 @@ class MinerConfig:
     # Also mine with samplers that do not need it (random, fixed, ...), to report the anchor
     # concentration of their buffers (Appendix B.5) in each task's buffer_stats.json and metrics.json.
     measure_concentration: bool = False
+    # Mine every boundary a second time with other seeds (new-frame subsample, probe noise, bootstrap of the
+    # held-out frames, reference subsample, k-means) and report each buffer's anchor concentration against it
+    # (anchor_concentration_independent in buffer_stats.json / metrics.json), so it is not true by construction.
+    independent_concentration: bool = False
     # Step-1 nearest-neighbour / step-3 kNN search: auto (exact below a work threshold, IVF above), flat
     # (always exact) or ivf. The choice, nprobe and the measured recall are in each mining report.
     index: str = "auto"
@@ -162,7 +168,8 @@ class ContinualBaseConfig:
 
     # Replay strategy (registered in lerobot_anchors.samplers.registry): none (no replay), fixed
     # (FixedER), random (RandER), anchor (AnchorER), random_minus_anchors (removal study),
-    # anchor_no_disagreement (ablation), mir (MIR), gss (GSS-Greedy), or one added by a plugin package.
+    # anchor_no_disagreement (ablation), mir (MIR), gss (GSS-Greedy), joint (every task at once: the
+    # upper-bound reference and multi-dataset training), or one added by a plugin package.
     # Its own options are --continual.<sampler>.*.
     sampler: str = "none"
     # Task strings of ``--dataset.repo_id`` (as in its ``meta/tasks.parquet``), trained in this order.
@@ -189,6 +196,14 @@ class ContinualBaseConfig:
     # Serve delta-timestamp windows from in-memory tensors (same frames and padding as LeRobot's
     # loader) instead of LeRobotDataset.__getitem__; only for datasets that fit in memory.
     in_memory: bool = True
+    # Memory budget in GB of the in-memory frames (--continual.in_memory=true), camera frames counted as
+    # decoded uint8 (video decoded once into a cache): checked before anything is decoded. 0 (default):
+    # 80 percent of the memory the OS reports available when the run starts.
+    in_memory_limit_gb: float = 0.0
+    # Where the decoded video frames of the in-memory path live: memory, or memmap (one .npy file per
+    # dataset and camera under <output_dir>/continual/video_cache, paged in by the OS and not counted
+    # in --continual.in_memory_limit_gb).
+    video_cache: str = "memory"
     # Checkpoint every N steps inside a task (0: only at task ends), for mid-task resume.
     save_freq: int = 0
 
@@ -230,6 +245,12 @@ class ContinualBaseConfig:
             raise ContinualConfigError(
                 f"--continual.heldout_episodes={self.heldout_episodes!r} must be >= 0."
             )
+        if not (math.isfinite(self.in_memory_limit_gb) and self.in_memory_limit_gb >= 0):
+            raise ContinualConfigError(
+                f"--continual.in_memory_limit_gb={self.in_memory_limit_gb!r} must be >= 0 (0: 80 % of the "
+                "available memory)."
+            )
+        check_choice("continual.video_cache", self.video_cache, VIDEO_CACHES)
         if self.save_freq < 0:
             raise ContinualConfigError(f"--continual.save_freq={self.save_freq!r} must be >= 0.")
         self.buffer.validate()

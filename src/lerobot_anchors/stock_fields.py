@@ -105,15 +105,11 @@ def _transforms_allowed(v, d, ctx) -> bool:
     return not getattr(v, "enable", False)
 
 
-def _push_allowed(v, d, ctx) -> bool:
-    return not v
-
-
 def _job_target_allowed(v, d, ctx) -> bool:
     return v in (None, "local")
 
 
-_NO_WORKERS = "the continual trainer assembles batches in the main process (no DataLoader workers)"
+_WORKERS = "data/loading.py BatchPrefetcher"
 _CONT_EVAL = "the continual evaluation after every task (--continual.eval.*)"
 
 #: Dotted field path (as on the command line, without ``--``) -> rule. Both LeRobot 0.6.1 and 0.7.x.
@@ -124,26 +120,22 @@ RULES: dict[str, FieldRule] = {
         "continual runs read map-style datasets (repo_type=dataset); buckets are streaming-only"
     ),
     "dataset.root": _h("local root of --dataset.repo_id"),
-    "dataset.episodes": _r(
-        "a continual run trains every episode of each task in --continual.tasks, less "
-        "--continual.heldout_episodes per task; choose tasks with --continual.tasks (or one dataset per "
-        "task with --continual.datasets)",
-        allowed=_is_none,
+    "dataset.episodes": _h(
+        "restricts the episodes of --dataset.repo_id the run uses, combined with --continual.tasks; each "
+        "task's held-out episodes are the last of its selected episodes (--continual.datasets are used whole)"
     ),
     "dataset.exclude_episodes": _r(
         "choose tasks with --continual.tasks; --continual.heldout_episodes holds episodes out", allowed=_falsy
     ),
-    "dataset.image_transforms": _r(
-        "image augmentation is not applied by the continual trainer yet; drop "
-        "--dataset.image_transforms.enable=true",
+    "dataset.image_transforms": _h(
+        "LeRobot's ImageTransforms on the camera frames of training batches (in-memory and streamed), per "
+        "sample as LeRobotDataset does; not on mining encodes or held-out losses; per-step replay "
+        "selections (MIR) are not augmented",
         subtree=True,
-        allowed=_transforms_allowed,
     ),
     "dataset.revision": _h("passed to every LeRobotDataset / metadata load"),
-    "dataset.use_imagenet_stats": _r(
-        "the continual trainer normalises camera images with the dataset's own statistics; pass "
-        "--dataset.use_imagenet_stats=false",
-        allowed=_imagenet_allowed,
+    "dataset.use_imagenet_stats": _h(
+        "camera stats replaced by ImageNet's before the normaliser is built, as lerobot-train's make_dataset"
     ),
     "dataset.video_backend": _h("passed to LeRobotDataset (pyav when unset)"),
     "dataset.return_uint8": _i(
@@ -198,16 +190,19 @@ RULES: dict[str, FieldRule] = {
         "LeRobot 0.7: as in a stock 0.7 run it does not set the training precision "
         "(--accelerator.mixed_precision does)"
     ),
-    "policy.use_peft": _r("LoRA/PEFT continual fine-tuning is not implemented yet", allowed=_falsy),
-    "policy.push_to_hub": _r(
-        "the continual trainer does not push policies to the Hub yet; pass --policy.push_to_hub=false "
-        "and upload a task's checkpoints/<step>/pretrained_model yourself",
-        allowed=_push_allowed,
+    "policy.use_peft": _h(
+        "as in lerobot-train: marks a PEFT policy (LeRobot 0.7 turns --policy.use_peft=true into the default "
+        "--peft.* config; a LoRA checkpoint's adapter is loaded on top of its base policy)"
     ),
-    "policy.repo_id": _i("only used to push, which is refused (see --policy.push_to_hub)"),
-    "policy.private": _i("only used to push, which is refused (see --policy.push_to_hub)"),
-    "policy.tags": _i("only used to push, which is refused (see --policy.push_to_hub)"),
-    "policy.license": _i("only used to push, which is refused (see --policy.push_to_hub)"),
+    "policy.push_to_hub": _h(
+        "the final policy (the last task's checkpoint: weights or LoRA adapter, processors, config, model "
+        "card) is published to --policy.repo_id when the last task is trained, local paths removed "
+        "(train/hub.py)"
+    ),
+    "policy.repo_id": _h("the model repo of --policy.push_to_hub and --save_checkpoint_to_hub"),
+    "policy.private": _h("visibility of the model repo created by a push"),
+    "policy.tags": _h("tags of the published policy's model card"),
+    "policy.license": _h("license of the published policy's model card"),
     "reward_model": _r(
         "continual runs train a policy (--policy.*), not a reward model", subtree=True, allowed=_is_none
     ),
@@ -223,10 +218,11 @@ RULES: dict[str, FieldRule] = {
     ),
     "sample_weighting": _r("sample weighting (RA-BC) is not supported in continual runs", True, _is_none),
     "ema": _r("EMA weights are not supported by the continual trainer yet", True, _is_none),
-    "peft": _r(
-        "LoRA/PEFT continual fine-tuning is not implemented yet; drop --peft.* (full fine-tuning)",
+    "peft": _h(
+        "LoRA/PEFT continual fine-tuning: the policy from --policy.path is wrapped once with "
+        "policy.wrap_with_peft(--peft.*), as lerobot-train does; every task trains the same adapter, the base "
+        "weights stay frozen, each checkpoint holds the adapter (train/peft.py)",
         subtree=True,
-        allowed=_is_none,
     ),
     # -- run -------------------------------------------------------------------------------------
     "output_dir": _h("run directory: checkpoints/, continual/ (state, matrices, metrics, plots)"),
@@ -236,12 +232,13 @@ RULES: dict[str, FieldRule] = {
     "seed": _h("initial weights, per-task RNG reseeding, batch order, buffer sampling"),
     "cudnn_deterministic": _r("the continual trainer does not set cuDNN flags yet"),
     "tf32": _r("the continual trainer leaves PyTorch's TF32 defaults; the flag is not applied yet"),
-    "num_workers": _r(
-        f"{_NO_WORKERS}; --continual.in_memory=true (default) serves windows from memory instead"
+    "num_workers": _h(
+        "DataLoader workers of the streamed path (--continual.in_memory=false), reading the known future "
+        "batches ahead; processes decoding video datasets into the in-memory cache"
     ),
-    "prefetch_factor": _i(f"a DataLoader worker setting; {_NO_WORKERS}"),
-    "persistent_workers": _i(f"a DataLoader worker setting; {_NO_WORKERS}"),
-    "dataloader_multiprocessing_context": _i(f"a DataLoader worker setting; {_NO_WORKERS}"),
+    "prefetch_factor": _h(f"passed to the streamed path's DataLoader ({_WORKERS})"),
+    "persistent_workers": _h(f"passed to the streamed path's DataLoader ({_WORKERS})"),
+    "dataloader_multiprocessing_context": _h(f"passed to the streamed path's DataLoader ({_WORKERS})"),
     "batch_size": _h("per-process batch size (replay and current-task frames together)"),
     "steps": _r(
         "the trainer sets the total to steps per task x number of tasks: use --continual.steps_per_task "
@@ -257,14 +254,17 @@ RULES: dict[str, FieldRule] = {
         "a continual run always writes a checkpoint at each task end (resume depends on it)",
         allowed=lambda v, d, ctx: bool(v),
     ),
-    "save_freq": _r("use --continual.save_freq=N (mid-task checkpoints every N steps, 0 = task ends only)"),
+    "save_freq": _m(
+        "--continual.save_freq=N: a checkpoint every N steps inside each task (step-exact resume), besides "
+        "each task end; giving both with different values is an error"
+    ),
     "checkpoint_format": _r("continual checkpoints are safetensors (unsharded runs only)"),
     "use_policy_training_preset": _h("optimizer and scheduler from the policy preset (see scheduler)"),
     "rename_map": _h("passed to make_policy"),
-    "save_checkpoint_to_hub": _r(
-        "the continual trainer does not push checkpoints to the Hub yet; upload "
-        "<output_dir>/checkpoints/<step> yourself",
-        allowed=_push_allowed,
+    "save_checkpoint_to_hub": _h(
+        "every checkpoint the run writes (task ends and --save_freq ones) goes to checkpoints/<step>/ of "
+        "--policy.repo_id with LeRobot's push_checkpoint_to_hub, local paths removed; a failed push is retried "
+        "on --resume"
     ),
     # -- stock evaluation ------------------------------------------------------------------------
     "eval.n_episodes": _r("use --continual.eval.n_episodes"),
@@ -297,7 +297,7 @@ RULES: dict[str, FieldRule] = {
     "job.image": _i("only used for an HF Jobs submission, which is refused"),
     "job.timeout": _i("only used for an HF Jobs submission, which is refused"),
     "job.detach": _i("only used for an HF Jobs submission, which is refused"),
-    "job.tags": _i("tags of Hub pushes; the continual trainer pushes no policy"),
+    "job.tags": _i("only used for an HF Jobs submission, which is refused"),
     # -- LeRobot 0.7 distributed runtime ---------------------------------------------------------
     "parallelism.dp_replicate": _h("data-parallel replicas: one per torchrun process (DDP)"),
     "parallelism.dp_shard": _r("sharded (FSDP) continual runs are not supported; use DDP (torchrun)"),

@@ -4,7 +4,8 @@
 
     lerobot-anchors-generate --suite=fetch_goals --tasks='[push_left,push_right]' \\
         --episodes_per_task=50 --repo_id=local/fetch_goals --root=data/fetch_goals --seed=0 \\
-        [--conditioning=onehot] [--vocabulary='[...]'] [--hold_steps=10] [--suite_options='{"obs_type": "pixels_agent_pos"}']
+        [--conditioning=onehot] [--vocabulary='[...]'] [--hold_steps=10] \\
+        [--suite_options='{"obs_type": "pixels_agent_pos", "image_size": 64}' [--video=true]]
 
 ``--vocabulary`` is the conditioning vocabulary (one-hot positions), default = ``--tasks``. Evaluate with
 ``--env.task`` set to the same list (comma-separated) so the conditioning vectors agree. Every flag is
@@ -72,6 +73,9 @@ class GenerateConfig:
     episode_length: int | None = None
     # Extra suite keyword arguments as a JSON/YAML object, e.g. '{"block_range": 0.03}'.
     suite_options: dict[str, Any] = field(default_factory=dict)
+    # Store the camera (e.g. --suite_options='{"obs_type": "pixels_agent_pos"}') as MP4 video through
+    # LeRobot's writer, like lerobot-record, instead of parquet images.
+    video: bool = False
     # Show a progress bar over the generated episodes.
     progress: bool = True
     # Show the Python traceback of an error (also: LEROBOT_ANCHORS_DEBUG=1).
@@ -153,11 +157,16 @@ class GenerateConfig:
         if self.episode_length is not None:
             kwargs["episode_length"] = self.episode_length
         try:
-            make_suite(self.suite, **kwargs)  # validates the suite options too
+            built = make_suite(self.suite, **kwargs)  # validates the suite options too
         except (SuiteConfigError, TypeError) as e:
             raise GenerateCLIError(f"--suite_options / --suite={self.suite}: {e}") from e
         except Exception as e:  # e.g. the language model is not installed
             raise GenerateCLIError(str(e)) from e
+        if self.video and not any(ft.get("dtype") == "image" for ft in built.features().values()):
+            raise GenerateCLIError(
+                f"--video=true but --suite={self.suite} has no camera with these options; add "
+                "--suite_options='{\"obs_type\": \"pixels_agent_pos\"}' (or drop --video)."
+            )
         self.tasks = tasks
         return kwargs
 
@@ -185,6 +194,7 @@ def run(cfg: GenerateConfig) -> int:
         max_attempts_factor=cfg.max_attempts_factor,
         hold_steps=hold,
         progress=cfg.progress,
+        video=cfg.video,
     )
     print(report.summary())
     print(f"report: {root / 'meta' / 'generation_report.json'}")

@@ -87,6 +87,7 @@ class GenerationReport:
     tasks: list[TaskReport]
     wall_s: float = 0.0
     complete: bool = True
+    video: bool = False  # cameras stored as MP4 video (else parquet images)
 
     @property
     def total_episodes(self) -> int:
@@ -196,6 +197,7 @@ def generate_dataset(
     max_attempts_factor: float = 3.0,
     hold_steps: int | None = 10,
     progress: bool = True,
+    video: bool = False,
 ) -> GenerationReport:
     """Write ``episodes_per_task`` successful expert demos of each task into one new dataset at ``root``.
 
@@ -203,6 +205,10 @@ def generate_dataset(
     ``ceil(max_attempts_factor * episodes_per_task)`` attempts keeps what it has; the report is then
     marked ``complete=False`` (and a warning is logged). ``root`` must not exist yet; it appears only
     once the dataset and its report are complete (see the module docstring).
+
+    ``video=True`` stores the camera features (``dtype: image`` in the suite's features, e.g. fetch_goals
+    with ``obs_type="pixels_agent_pos"``) as MP4 video through LeRobot's own writer and encoder, as
+    ``lerobot-record`` does; without a camera feature it is refused (nothing to encode).
     """
     from lerobot.datasets import LeRobotDataset
 
@@ -230,6 +236,14 @@ def generate_dataset(
         )
 
     features = dict(suite.features())
+    if video:
+        cams = [k for k, ft in features.items() if ft.get("dtype") == "image"]
+        if not cams:
+            raise GenerationError(
+                f"video=True but suite '{suite.name}' has no camera feature with these options; give it one "
+                "(e.g. suite option obs_type='pixels_agent_pos') or drop video."
+            )
+        features = {k: ({**ft, "dtype": "video"} if k in cams else ft) for k, ft in features.items()}
     features[SUCCESS_KEY] = {"dtype": "bool", "shape": (1,), "names": None}
     max_attempts = int(np.ceil(max_attempts_factor * episodes_per_task))
     t0 = time.perf_counter()
@@ -245,6 +259,7 @@ def generate_dataset(
         vocabulary=list(vocab),
         suite_options=_suite_options(suite),
         tasks=[TaskReport(t, suite.task_description(t)) for t in tasks],
+        video=video,
     )
     with atomic_output_dir(root) as partial:
         ds = LeRobotDataset.create(
@@ -253,7 +268,7 @@ def generate_dataset(
             features=features,
             root=partial,
             robot_type=getattr(suite, "robot_type", suite.name),
-            use_videos=False,
+            use_videos=video,
         )
         _write_episodes(suite, ds, report, episodes_per_task, max_attempts, hold_steps, progress)
         report.wall_s = time.perf_counter() - t0

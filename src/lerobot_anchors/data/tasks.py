@@ -304,7 +304,15 @@ class TaskSplit:
         return self._frames(self.heldout_episodes(task))
 
 
-def split_by_task(meta: Any | Sequence[Any], tasks: Sequence[str] | None, heldout_episodes: int) -> TaskSplit:
+EPISODES_FLAG = "--dataset.episodes"
+
+
+def split_by_task(
+    meta: Any | Sequence[Any],
+    tasks: Sequence[str] | None,
+    heldout_episodes: int,
+    episodes: Sequence[int] | None = None,
+) -> TaskSplit:
     """Map each task to its episodes and frames and hold out its last ``heldout_episodes`` episodes.
 
     Args:
@@ -314,6 +322,9 @@ def split_by_task(meta: Any | Sequence[Any], tasks: Sequence[str] | None, heldou
         tasks: the task strings (as in the dataset's ``task`` column) the run trains on; ``None`` means
             every task of the dataset(s), in order of first appearance.
         heldout_episodes: how many of the last episodes (by episode id) of each task to hold out.
+        episodes: only these episode ids (``--dataset.episodes``; with several datasets, ids offset like
+            ``TaskSplit.episode_offsets``) are used: each task keeps its episodes among them, and its
+            held-out episodes are the last of those. ``None``: every episode.
 
     Raises:
         ValueError: an episode has zero or several tasks (naming it), a requested task is not in the
@@ -363,9 +374,26 @@ def split_by_task(meta: Any | Sequence[Any], tasks: Sequence[str] | None, heldou
     if missing:
         raise ValueError(f"Task(s) {missing} are not in the dataset; available tasks: {available}.")
 
+    keep = None
+    if episodes is not None:
+        keep = np.unique(np.asarray(list(episodes), dtype=np.int64))
+        bad = keep[(keep < 0) | (keep >= len(task_arr))]
+        if len(bad):
+            raise ValueError(
+                f"{EPISODES_FLAG} names episode(s) {bad.tolist()} that the dataset does not have "
+                f"(episodes 0..{len(task_arr) - 1})."
+            )
     episodes_by_task: dict[str, np.ndarray] = {}
     for task in selected:
         eps = np.flatnonzero(task_arr == task).astype(np.int64)
+        if keep is not None:
+            eps = eps[np.isin(eps, keep)]
+            if len(eps) <= heldout_episodes:
+                raise ValueError(
+                    f"Task {task!r} has {len(eps)} episode(s) in {EPISODES_FLAG}; holding out "
+                    f"{heldout_episodes} would leave no training episode. Add episodes of this task to "
+                    f"{EPISODES_FLAG}, drop the task from --continual.tasks, or lower {HELDOUT_FLAG}."
+                )
         if len(eps) <= heldout_episodes:
             raise ValueError(
                 f"Task {task!r} has {len(eps)} episode(s); holding out {heldout_episodes} would leave no "

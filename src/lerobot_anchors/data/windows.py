@@ -15,10 +15,11 @@ Differences from ``LeRobotDataset``:
 * It is indexed by **global frame index** (the ``index`` column), also with an ``episodes=`` subset
   (``LeRobotDataset`` takes the row position there); only frames of loaded episodes are valid.
 * ``len(ds)`` is the number of loaded frames; the valid indices are ``ds.indices``.
-* Video features are not supported (decoding every frame would not fit in memory for real datasets):
-  train with ``--continual.in_memory=false``. Image features stored in the parquet (``dtype: image``)
-  are decoded once into uint8 ``(N, C, H, W)``, i.e. ``N*H*W*C`` bytes (a 96x96 RGB camera costs
-  27 kB per frame, 0.55 GB for 20k frames) and returned as float32 in [0, 1] like LeRobot.
+* Camera features, stored in the parquet (``dtype: image``) or as video (``dtype: video``, decoded with
+  LeRobot's own decoder by :mod:`lerobot_anchors.data.video_cache`), are decoded once into uint8
+  ``(N, C, H, W)``, i.e. ``N*H*W*C`` bytes (a 96x96 RGB camera costs 27 kB per frame, 0.55 GB for 20k
+  frames) and returned as float32 in [0, 1] like LeRobot. The trainer sizes this against
+  ``--continual.in_memory_limit_gb`` before decoding (:mod:`lerobot_anchors.data.loading`).
 """
 
 from __future__ import annotations
@@ -83,14 +84,9 @@ def frames_in_memory_bytes(meta: Any, episodes: Sequence[int] | None = None) -> 
 
 
 def fits_in_memory(meta: Any, limit_bytes: int, episodes: Sequence[int] | None = None) -> bool:
-    """Whether the in-memory path can serve ``meta``: no video features and the estimate is under the limit.
-
-    The trainer calls this to fall back to LeRobot's own loader instead of failing.
-    """
+    """Whether the in-memory path can serve ``meta``: the estimate (camera frames as uint8, video
+    included) is under the limit."""
     meta = getattr(meta, "meta", meta)
-    if meta.video_keys:
-        logger.info("In-memory windows do not support video features %s.", meta.video_keys)
-        return False
     need = frames_in_memory_bytes(meta, episodes)
     if need > limit_bytes:
         logger.info("In-memory windows need ~%.2f GB, over the %.2f GB limit.", need / 1e9, limit_bytes / 1e9)
@@ -163,6 +159,10 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
         delta_indices: LeRobot's ``delta_indices`` (``{key: [frame offsets]}``); ``None`` uses the
             dataset's own (from its ``delta_timestamps``), ``{}`` disables windows.
         progress: show a progress bar while decoding image columns.
+        video_frames: the decoded video features (``{key: uint8 (len(hf_dataset), C, H, W)}`` in
+            ``hf_dataset`` row order, from :func:`~lerobot_anchors.data.video_cache.decode_video_cache`);
+            ``None`` decodes them here with ``num_workers`` processes.
+        num_workers: decoding processes when ``video_frames`` is not given.
 
     ``ds[i]`` equals ``dataset[row of i]``; ``ds.get_batch(indices)`` equals ``default_collate`` of
     ``[ds[i] for i in indices]`` and is the fast path (no per-frame Python loop).
@@ -174,17 +174,14 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
         delta_indices: Mapping[str, Sequence[int]] | None = None,
         *,
         progress: bool = True,
+        video_frames: Mapping[str, torch.Tensor] | None = None,
+        num_workers: int = 0,
     ) -> None:
         super().__init__()
         meta = dataset.meta
         self.meta = meta
         self.repo_id: str = getattr(dataset, "repo_id", "?")
-        if meta.video_keys:
-            raise NotImplementedError(
-                f"Dataset {self.repo_id!r} has video features {meta.video_keys}; in-memory windows only "
-                f"serve low-dim and parquet image features. Train with {IN_MEMORY_FIX}."
-            )
-        if meta.depth_keys:
+        if getattr(meta, "depth_keys", None):
             raise NotImplementedError(
                 f"Dataset {self.repo_id!r} has depth features {meta.depth_keys}, which in-memory windows do "
                 f"not convert like LeRobot. Train with {IN_MEMORY_FIX}."
@@ -193,10 +190,22 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
             delta_indices = _dataset_delta_indices(dataset) or {}
         self.delta_indices: dict[str, list[int]] = {k: [int(d) for d in v] for k, v in delta_indices.items()}
         self.image_transforms: Callable | None = getattr(dataset, "image_transforms", None)
-        self.image_keys: list[str] = list(meta.image_keys)
+        self.video_keys: list[str] = list(meta.video_keys)
+        self.image_keys: list[str] = list(meta.image_keys) + self.video_keys
 
         hf = dataset.hf_dataset
-        columns = list(hf.column_names)
+        if self.video_keys and video_frames is None:
+            from .video_cache import decode_video_cache
+
+            video_frames = decode_video_cache(dataset, num_workers=num_workers, progress=progress)
+        # LeRobot 0.6 puts the video frames first in an item, 0.7 after the pad masks: follow the item.
+        self._key_order: list[str] | None = list(dataset[0]) if self.video_keys else None
+        for key in self.video_keys:
+            if key not in (video_frames or {}) or len(video_frames[key]) != len(hf):
+                raise ValueError(
+                    f"video_frames must hold {len(hf)} decoded frames of {key!r} for dataset {self.repo_id!r}."
+                )
+        columns = self.video_keys + list(hf.column_names)  # LeRobot puts the video frames first
         lang = [c for c in columns if c in _LANGUAGE_COLUMNS]
         if lang:
             raise NotImplementedError(
@@ -215,9 +224,12 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
         # back as float32 and (1,) features as 0-d tensors): the stored tensors follow it exactly.
         reference = hf[0]
         self._columns: dict[str, torch.Tensor] = {}
-        non_image = [c for c in columns if c not in self.image_keys]
+        non_image = [c for c in hf.column_names if c not in self.image_keys]
         numpy_view = hf.with_format("numpy", columns=non_image)[:] if non_image else {}
         for key in columns:
+            if key in self.video_keys:
+                self._columns[key] = torch.as_tensor(video_frames[key])
+                continue
             ref = reference[key]
             if key in self.image_keys:
                 col = _decode_images(hf, key, progress)
@@ -334,6 +346,8 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
                     pads[key] = pad if i == 0 else pad.clone()  # LeRobot gives each key its own mask
         for key, col in self._columns.items():
             value = col[window_rows.get(key, rows)]
+            if key in self.video_keys and len(self.delta_indices.get(key, ())) == 1:
+                value = value.squeeze(1)  # LeRobot squeezes a one-frame video window to (C, H, W)
             if key in self.image_keys:
                 value = value.to(torch.float32).div_(255.0)
                 if self.image_transforms is not None:
@@ -342,6 +356,8 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
         for key in self.delta_indices:
             batch[f"{key}_is_pad"] = pads[key]
         batch["task"] = self._task_array[self._columns["task_index"][rows].numpy()].tolist()
+        if self._key_order is not None:
+            batch = {k: batch[k] for k in self._key_order if k in batch} | batch
         return batch
 
     def __getitem__(self, idx: int) -> dict[str, Any]:

@@ -30,15 +30,18 @@ __all__ = [
     "anchor_concentration",
     "auc",
     "auc_per_task",
+    "concentrations",
     "delta_pairs",
     "fwt",
     "fwt_per_task",
+    "heldout_loss_metrics",
     "mean_sem",
     "nbt",
     "nbt_per_task",
     "pairwise_delta",
     "summarize_runs",
     "task_conflict_nbt",
+    "top_anchor_overlap",
     "top_conflict_pairs",
 ]
 
@@ -339,6 +342,70 @@ def anchor_concentration(
     return float(np.isin(selected, anchor_set).mean())
 
 
+def _top_anchor_set(past: np.ndarray, scores: np.ndarray, share: float) -> np.ndarray:
+    """The ``floor(share * P)`` (at least one) best-scored past frames, as in :func:`anchor_concentration`."""
+    key = np.where(np.isnan(scores), np.inf, scores)
+    n_top = min(max(1, math.floor(share * past.size + 1e-9)), int(np.isfinite(scores).sum()))
+    return past[np.argsort(key, kind="stable")[:n_top]]
+
+
+def top_anchor_overlap(past_indices: Any, scores_a: Any, scores_b: Any, *, top_anchor_share: float = 0.1) -> float:
+    """Jaccard overlap of the top-``top_anchor_share`` anchor sets of two minings of the same past.
+
+    Why: the concentration against an independent mining is only informative if the two minings agree
+    on what an anchor is more than chance (a uniformly random pair of 10 % sets overlaps ~0.05); this
+    number says how reproducible the anchor set is under a new reference subsample, held-out resample and
+    probe noise.
+    """
+    past = np.asarray(past_indices)
+    a = np.asarray(scores_a, dtype=np.float64)
+    b = np.asarray(scores_b, dtype=np.float64)
+    if a.shape != past.shape or b.shape != past.shape:
+        raise ValueError(f"both score arrays must align with `past_indices` {past.shape}; got {a.shape}, {b.shape}")
+    sa, sb = _top_anchor_set(past, a, top_anchor_share), _top_anchor_set(past, b, top_anchor_share)
+    union = np.union1d(sa, sb).size
+    return float(np.intersect1d(sa, sb).size / union) if union else float("nan")
+
+
+def concentrations(
+    buffer_indices: Any,
+    past_indices: Any,
+    building_scores: Any | None,
+    independent_scores: Any | None,
+    *,
+    sample_counts: Any = None,
+    top_anchor_share: float = 0.1,
+    most_sampled_share: float = 0.4,
+) -> dict[str, float | None]:
+    """A buffer's anchor concentration against the mining that built it and against an independent one.
+
+    Why both: a buffer built from a mining's top anchors (AnchorER) scores at least its anchor share
+    against that same mining *by construction*; against a second mining (another reference subsample,
+    held-out resample and probe noise) it scores only as much as its anchors are reproducible. Keys:
+    ``anchor_concentration`` (building mining, None without one), ``anchor_concentration_independent``
+    (None without one), ``top_anchor_overlap`` (Jaccard of the two top anchor sets, None unless both).
+    """
+    out: dict[str, float | None] = {
+        "anchor_concentration": None,
+        "anchor_concentration_independent": None,
+        "top_anchor_overlap": None,
+    }
+    if len(np.asarray(buffer_indices)) == 0:
+        return out
+    kw = dict(sample_counts=sample_counts, top_anchor_share=top_anchor_share, most_sampled_share=most_sampled_share)
+    if building_scores is not None:
+        out["anchor_concentration"] = anchor_concentration(buffer_indices, past_indices, building_scores, **kw)
+    if independent_scores is not None:
+        out["anchor_concentration_independent"] = anchor_concentration(
+            buffer_indices, past_indices, independent_scores, **kw
+        )
+    if building_scores is not None and independent_scores is not None:
+        out["top_anchor_overlap"] = top_anchor_overlap(
+            past_indices, building_scores, independent_scores, top_anchor_share=top_anchor_share
+        )
+    return out
+
+
 # --------------------------------------------------------------------------------------------------------
 # Aggregation over runs
 # --------------------------------------------------------------------------------------------------------
@@ -381,6 +448,42 @@ def summarize_runs(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, flo
         mean, sem = mean_sem(vals)
         out[key] = {"mean": mean, "sem": sem, "n": int(np.isfinite(np.asarray(vals, float)).sum())}
     return out
+
+
+def heldout_loss_metrics(loss: Any, task_names: Sequence[str]) -> dict[str, Any]:
+    """Forgetting measured by the held-out loss matrix, for runs without a simulator (a real robot).
+
+    ``loss[i, j]`` is the behaviour-cloning loss on task ``i``'s held-out episodes after training task
+    ``j``. The summary mirrors NBT with the sign of a loss: ``loss_nbt_per_task[i]`` is the mean over
+    ``j > i`` of ``loss[i, j] - loss[i, i]`` (how much worse task ``i`` got after it was learnt; higher is
+    more forgetting), ``loss_nbt`` their mean. Losses are not bounded by 1, so this does not reuse the
+    success-matrix checks; the diagonal must be finite (every task scored right after its training).
+    """
+    arr = np.asarray(loss, dtype=float)
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise ValueError(f"loss must be a square (N, N) matrix, got shape {arr.shape}")
+    names = _check_names(task_names, arr.shape[0], "task_names")
+    n = arr.shape[0]
+    diag = np.diag(arr)
+    if not np.isfinite(diag).all():
+        raise ValueError("loss: the diagonal (each task right after its own training) must be finite")
+    finite = arr[np.isfinite(arr)]
+    if (finite < 0).any():
+        raise ValueError("loss: held-out losses must be >= 0")
+    per_task = []
+    for i in range(n - 1):
+        later = arr[i, i + 1 :]
+        later = later[np.isfinite(later)]
+        per_task.append(float((later - arr[i, i]).mean()) if later.size else float("nan"))
+    per = np.asarray(per_task, dtype=float)
+    return {
+        "task_names": names,
+        "loss_nbt": _json_float(np.nanmean(per)) if per.size and np.isfinite(per).any() else None,
+        "loss_nbt_per_task": [_json_float(v) for v in per],
+        "diag_loss_per_task": [_json_float(v) for v in diag],
+        "final_loss_per_task": [_json_float(v) for v in arr[:, -1]],
+        "loss_matrix": [[_json_float(v) for v in row] for row in arr],
+    }
 
 
 def _json_float(x: float) -> float | None:

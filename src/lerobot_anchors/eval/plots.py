@@ -27,6 +27,8 @@ __all__ = [
     "plot_comparison",
     "plot_delta_histogram",
     "plot_latent_pca",
+    "plot_loss_matrix",
+    "plot_step2_diagnostics",
     "plot_success_matrix",
     "plot_sweep",
     "plot_task_curves",
@@ -95,6 +97,43 @@ def plot_success_matrix(
     ax.set_xlabel("after training task j")
     ax.set_ylabel("task evaluated i")
     ax.set_title(title or "Success matrix $c_{i,j}$")
+    return _save(fig, path)
+
+
+def plot_loss_matrix(loss: Any, task_names: Sequence[str], path: str | Path, title: str | None = None) -> Path:
+    """Heatmap of the held-out loss matrix ``L[i, j]`` (task ``i``'s held-out loss after training task ``j``).
+
+    The forgetting picture of a run without a simulator: a row that gets brighter to the right of its
+    diagonal is a task being forgotten. The colour range comes from the data (losses are unbounded);
+    NaN cells (not yet evaluated) are blank.
+    """
+    arr = np.asarray(loss, dtype=float)
+    if arr.ndim != 2 or arr.shape[0] != arr.shape[1]:
+        raise ValueError(f"loss must be a square (N, N) matrix, got shape {arr.shape}")
+    names = _check_names(task_names, arr.shape[0])
+    n = len(names)
+    finite = arr[np.isfinite(arr)]
+    vmin, vmax = (float(finite.min()), float(finite.max())) if finite.size else (0.0, 1.0)
+    if vmax <= vmin:
+        vmax = vmin + 1e-6
+    size = max(3.5, 0.65 * n + 2.0)
+    fig = _new_figure(size + 1.0, size)
+    ax = fig.add_subplot()
+    img = ax.imshow(np.ma.masked_invalid(arr), cmap="magma", vmin=vmin, vmax=vmax)
+    fig.colorbar(img, ax=ax, fraction=0.046, pad=0.04, label="held-out loss")
+    mid = (vmin + vmax) / 2
+    for i in range(n):
+        for j in range(n):
+            v = arr[i, j]
+            if math.isfinite(v):
+                ax.text(j, i, f"{v:.3g}", ha="center", va="center", fontsize=8 if n <= 10 else 6,
+                        color="black" if v > mid else "white")  # fmt: skip
+    labels = [_short(t) for t in names]
+    ax.set_xticks(range(n), labels, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(n), labels, fontsize=8)
+    ax.set_xlabel("after training task j")
+    ax.set_ylabel("task evaluated i")
+    ax.set_title(title or "Held-out loss $L_{i,j}$")
     return _save(fig, path)
 
 
@@ -413,4 +452,81 @@ def plot_sweep(
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
+    return _save(fig, path)
+
+
+def plot_step2_diagnostics(
+    path: str | Path,
+    *,
+    new_disagreement: Any | None,
+    overlap_idx: Any,
+    disagreement_idx: Any,
+    threshold: float | None,
+    rule: str,
+    heldout_disagreement: Any | None = None,
+    disagreement_positions: Any = (),
+    anchor_positions: Any = (),
+    bins: int = 30,
+    title: str | None = None,
+    fallback: str | None = None,
+) -> Path:
+    """Step 2 of one boundary at a glance: does the disagreement threshold separate anything, and where
+    in their episodes do the disagreement set and the anchors lie?
+
+    Left: the old policy's disagreement on the new frames (all of them, and the step-1 overlap set that
+    step 2 filters), the held-out old-task disagreement it is calibrated on, and the threshold (``mu + 2
+    sigma`` for the ``heldout`` rule, the top-share cut-off for ``top_share``); the title gives the pass
+    rate ``|D_OD| / |D_SID|``. A pass rate of 0 % or 100 % means step 2 did not discriminate.
+    Right: the position of each frame within its episode (frame index / (episode length - 1), 0 = start),
+    for the disagreement set (new task) and the top anchors (old tasks). Anchors piled at 0 are
+    episode-start frames: what the miner finds when step 2 passes the whole overlap set.
+    """
+    n_overlap = int(np.size(overlap_idx))
+    n_dis = int(np.size(disagreement_idx))
+    fig = _new_figure(10.0, 3.8)
+    ax, ax2 = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    rate = f"{n_dis}/{n_overlap} = {n_dis / n_overlap:.0%}" if n_overlap else "no overlap"
+    if fallback:
+        rate = f"0/{n_overlap} (fell back to the overlap set)"
+    if new_disagreement is not None and np.size(new_disagreement):
+        d = np.asarray(new_disagreement, dtype=np.float64)
+        parts = [d[np.isfinite(d)]]
+        ho = None if heldout_disagreement is None else np.asarray(heldout_disagreement, dtype=np.float64)
+        if ho is not None and ho.size:
+            parts.append(ho[np.isfinite(ho)])
+        lo, hi = min(float(p.min()) for p in parts if p.size), max(float(p.max()) for p in parts if p.size)
+        edges = np.linspace(lo, hi if hi > lo else lo + 1e-6, bins + 1)
+        ax.hist(d, bins=edges, color="#bbbbbb", label=f"new frames (n={d.size})")
+        if n_overlap:
+            ax.hist(d[np.asarray(overlap_idx, dtype=np.int64)], bins=edges, color="#4c72b0", alpha=0.8,
+                    label=f"overlap set (n={n_overlap})")  # fmt: skip
+        if ho is not None and ho.size:
+            ax.hist(ho, bins=edges, histtype="step", color="#55a868", lw=1.5, label=f"held-out old (n={ho.size})")
+        if threshold is not None and np.isfinite(threshold):
+            name = r"$\mu + 2\sigma$" if rule == "heldout" else "top-share cut-off"
+            ax.axvline(float(threshold), color="#c44e52", ls="--", lw=1.2, label=f"{name} = {threshold:.3g}")
+        ax.set_xlabel("action disagreement (noise -> denoise)")
+        ax.set_ylabel("frames")
+        ax.legend(fontsize=7)
+    else:
+        ax.text(0.5, 0.5, "no disagreement probe\n(ablation: step 2 skipped)", ha="center", va="center")
+        ax.set_axis_off()
+    ax.set_title(f"step 2 ({rule}): pass rate {rate}", fontsize=9)
+    edges = np.linspace(0.0, 1.0, 11)
+    for values, colour, label in (
+        (disagreement_positions, "#c44e52", "disagreement set (new)"),
+        (anchor_positions, "#8172b2", "top anchors (old)"),
+    ):
+        v = np.asarray(values, dtype=np.float64)
+        if v.size:
+            ax2.hist(v, bins=edges, weights=np.full(v.size, 1.0 / v.size), histtype="step", lw=1.8, color=colour,
+                     label=f"{label}, n={v.size}")  # fmt: skip
+    ax2.set_xlim(0.0, 1.0)
+    ax2.set_xlabel("position in episode (0 = first frame, 1 = last)")
+    ax2.set_ylabel("share of frames")
+    if ax2.get_legend_handles_labels()[0]:
+        ax2.legend(fontsize=7)
+    ax2.set_title("where the conflict lies", fontsize=9)
+    if title:
+        fig.suptitle(title, fontsize=10)
     return _save(fig, path)

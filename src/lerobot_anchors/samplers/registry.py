@@ -36,6 +36,7 @@ BUILTIN: dict[str, str] = {
     "anchor_no_disagreement": "lerobot_anchors.samplers.strategies.anchor_no_disagreement:AnchorNoDisagreement",
     "mir": "lerobot_anchors.samplers.strategies.mir:MIR",
     "gss": "lerobot_anchors.samplers.strategies.gss:GSS",
+    "joint": "lerobot_anchors.samplers.strategies.joint:JointTraining",
 }
 
 

@@ -12,11 +12,12 @@ import logging
 
 import numpy as np
 
-from lerobot_anchors.errors import ContinualConfigError
+from lerobot_anchors.errors import ContinualConfigError, RunStateError
 from lerobot_anchors.samplers import Budget, BufferManifest, build_boundary
 from lerobot_anchors.samplers.strategies.base import Boundary
 from lerobot_anchors.train.context import RunContext
 from lerobot_anchors.train.state import maybe_crash
+from lerobot_anchors.train.tracking import log_mining
 from lerobot_anchors.utils import atomic_write_json
 
 logger = logging.getLogger(__name__)
@@ -74,6 +75,7 @@ def build_buffer(ctx: RunContext, n: int, previous: BufferManifest | None):
         maybe_crash("mining", n)
         if mining is not None and ctx.is_main:
             write_buffer_stats(ctx, n, manifest, past, mining)
+            log_mining(ctx, n)  # the boundary's mining statistics to wandb / trackio
     if ctx.is_main:
         manifest.save(manifest_path(ctx, n))
         if cc.buffer.push_to_hub and len(manifest) > 0:
@@ -184,9 +186,17 @@ def provenance(ctx: RunContext, n: int) -> dict:
 
 
 def push_buffer(ctx: RunContext, n: int, manifest) -> None:
+    """Export boundary ``n``'s buffer (once) and push it to ``<push_repo_prefix>_task<n>``.
+
+    Resumable at every point: the export is atomic (``export_buffer`` renames a complete folder into
+    place), every hub call is create-or-update, and ``buffer_pushed.json`` is written only after the hub
+    accepted the commit. So a run killed here, or whose push failed (hub down, refused), redoes only what
+    is missing when it is resumed (:func:`build_buffer` retries an unpushed manifest). A failed push stops
+    the run (exit 1) after the manifest is saved, naming the repo and ``--resume=true``.
+    """
     from lerobot.datasets.factory import resolve_delta_timestamps
 
-    from lerobot_anchors.data.export import export_buffer
+    from lerobot_anchors.data.export import BufferPushError, export_buffer
     from lerobot_anchors.data.export import push_buffer as _push
 
     cc = ctx.cc
@@ -202,7 +212,16 @@ def push_buffer(ctx: RunContext, n: int, manifest) -> None:
             root=root,
             provenance=provenance(ctx, n),
         )
-    _push(root, repo_id)
+    maybe_crash("push", n)  # fault injection: exported, not yet uploaded
+    try:
+        _push(root, repo_id)
+    except BufferPushError as exc:
+        raise RunStateError(
+            f"task {n}'s replay buffer could not be pushed: {exc} The run stopped before training task {n} "
+            "(its buffer manifest is saved); once the hub is reachable, continue with the same command and "
+            "--resume=true, which retries the push (or resume with --continual.buffer.push_to_hub=false to "
+            "train without pushing)."
+        ) from exc
     atomic_write_json(ctx.task_dir(n) / PUSHED_FILE, {"repo_id": repo_id})
 
 

@@ -52,6 +52,10 @@ class RunContext:
     tracker: Any = None  # experiment logger (wandb / trackio through compat), main process only
     buffer_source: Any = None  # a loaded --continual.buffer.source export, when given
     stop: Any = None  # a train.state.SafeStop while the run is driven, else None
+    image_transforms: Any = None  # --dataset.image_transforms (training batches only)
+    camera_keys: list = dataclasses.field(default_factory=list)
+    data_setup_s: float = 0.0  # building ctx.data (camera decoding + cache on the in-memory path)
+    prefetcher: Any = None  # data.loading.BatchPrefetcher of the streamed path, made by start_batches
 
     # -- derived ------------------------------------------------------------------------------------
 
@@ -73,21 +77,58 @@ class RunContext:
 
     @property
     def unwrapped(self):
-        return self.accelerator.unwrap_model(self.policy)
+        from lerobot_anchors.train.peft import base_policy
+
+        return base_policy(self.accelerator.unwrap_model(self.policy))  # --peft.*: the policy in the PeftModel
 
     def task_dir(self, n: int) -> Path:
         return self.cdir / "tasks" / f"{n:02d}_{slugify(self.order[n])}"
 
     def batch_from_indices(self, indices) -> dict:
-        """The LeRobot-preprocessed batch of these global frames (windows, padding masks, normalisation)."""
-        from lerobot_anchors.adapters.encode import uint8_images_to_float
+        """The LeRobot-preprocessed batch of these global frames (windows, padding masks, normalisation).
 
-        data = self.data
-        if hasattr(data, "get_batch"):  # in-memory windows: one vectorised gather
-            batch = data.get_batch(list(indices))
-        else:
-            batch = torch.utils.data.default_collate([data[int(i)] for i in indices])
+        Training batches (the :class:`~lerobot_anchors.data.loading.TrainIndices` that
+        :meth:`start_batches` yields) get ``--dataset.image_transforms`` and, on the streamed path, come
+        from the prefetching loader; any other indices (mining, held-out losses, a per-step replay
+        selection) are read synchronously and unaugmented.
+        """
+        from lerobot_anchors.adapters.encode import uint8_images_to_float
+        from lerobot_anchors.data.loading import TrainIndices, apply_image_transforms
+
+        train = isinstance(indices, TrainIndices)
+        batch = self.prefetcher.take(indices) if train and self.prefetcher is not None else None
+        if batch is None:
+            data = self.data
+            if hasattr(data, "get_batch"):  # in-memory windows: one vectorised gather
+                batch = data.get_batch(list(indices))
+            else:
+                batch = torch.utils.data.default_collate([data[int(i)] for i in indices])
+            if train:
+                batch = apply_image_transforms(batch, self.image_transforms, self.camera_keys)
         return self.preprocessor(uint8_images_to_float(batch))
+
+    def start_batches(self, sampler, plan=None, task_index: int = 0):
+        """The hook before a task's step loop: ``sampler = ctx.start_batches(sampler, plan, n)``.
+
+        Returns an iterable over the same index lists as ``sampler`` whose items mark training batches
+        (augmented by :meth:`batch_from_indices`). On the streamed path (``--continual.in_memory=false``)
+        with ``--num_workers`` > 0 it also starts reading this process's batches ahead in DataLoader
+        workers. Strategies that choose replay per step (``plan.selects``, e.g. MIR) rebuild the index
+        list in the loop, so their batches are read synchronously (and unaugmented).
+        """
+        from lerobot_anchors.data.loading import BatchPrefetcher, TrainBatches
+
+        batches = [list(b) for b in sampler]
+        selects = bool(getattr(plan, "selects", False))
+        if not self.cc.in_memory and self.cfg.num_workers > 0 and not selects:
+            if self.prefetcher is None:
+                self.prefetcher = BatchPrefetcher(self.data, self.cfg, self.image_transforms, self.camera_keys)
+            world, rank = self.accelerator.num_processes, self.accelerator.process_index
+            mine = [b for i, b in enumerate(batches) if i % world == rank]
+            self.prefetcher.start(mine, seed=self.seed * 1000 + task_index)
+        elif self.prefetcher is not None:
+            self.prefetcher.close_iteration()
+        return TrainBatches(sampler, batches)
 
     def past_data(self, n: int):
         """Every training frame of tasks ``0 .. n-1``, as the strategies see the past at boundary ``n``."""
@@ -125,8 +166,6 @@ def build_context(cfg, accelerator=None) -> RunContext:
     ``cfg`` must already be resolved (:func:`lerobot_anchors.train.entry.prepare_config`). Metadata
     checks come first, so a wrong task or env fails before any frame or weight is loaded.
     """
-    from lerobot.datasets import LeRobotDataset
-    from lerobot.datasets.factory import resolve_delta_timestamps
     from lerobot.policies import make_policy, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
     from lerobot.utils.utils import init_logging
@@ -143,7 +182,9 @@ def build_context(cfg, accelerator=None) -> RunContext:
     init_logging(accelerator=accelerator)
     is_main = accelerator.is_main_process
     drop_last = getattr(cfg.policy, "drop_n_last_frames", 0) or 0
-    frames = build_task_frames(order, where, sources, cc.heldout_episodes, drop_last)
+    frames = build_task_frames(
+        order, where, sources, cc.heldout_episodes, drop_last, episodes=cfg.dataset.episodes
+    )
     steps_per_task = _resolve_steps(cfg, frames, accelerator.num_processes)
     cfg.steps = steps_per_task * len(order)  # what LeRobot's checkpoint names and train_config record
 
@@ -175,36 +216,16 @@ def build_context(cfg, accelerator=None) -> RunContext:
         ctx.buffer_source = load_buffer(cc.buffer.source)
 
     meta0 = sources[0].meta
-    delta_ts = resolve_delta_timestamps(cfg.policy, meta0)
-    ctx.lerobot_datasets = [
-        LeRobotDataset(
-            s.repo_id,
-            root=s.root,
-            delta_timestamps=delta_ts,
-            revision=cfg.dataset.revision,
-            video_backend=cfg.dataset.video_backend or "pyav",
-            tolerance_s=cfg.tolerance_s,
-        )
-        for s in sources
-    ]
-    from lerobot_anchors.data.finite import check_finite
+    from lerobot_anchors.data.loading import build_training_data
 
-    for s, ds in zip(sources, ctx.lerobot_datasets):
-        check_finite(ds, s.repo_id)  # before any weight is built: NaN data is refused with its place
-    if cc.in_memory:
-        from lerobot_anchors.data.windows import ConcatWindowDataset
-
-        ctx.data = ConcatWindowDataset(ctx.lerobot_datasets)
-    else:
-        ctx.data = torch.utils.data.ConcatDataset(ctx.lerobot_datasets)
-
-    stats = meta0.stats
-    if len(sources) > 1:
-        from lerobot.datasets.compute_stats import aggregate_stats
-
-        stats = aggregate_stats([s.meta.stats for s in sources])
+    td = build_training_data(cfg, sources, frames, out_dir=ctx.out, progress=ctx.show_progress)
+    ctx.lerobot_datasets, ctx.data, stats = td.lerobot_datasets, td.data, td.stats
+    ctx.image_transforms, ctx.camera_keys, ctx.data_setup_s = td.image_transforms, td.camera_keys, td.setup_s
     set_seed(ctx.seed, accelerator=accelerator)  # the initial weights, as in lerobot-train
     policy = make_policy(cfg=cfg.policy, ds_meta=meta0, rename_map=cfg.rename_map)
+    from lerobot_anchors.train.peft import wrap_policy
+
+    policy = wrap_policy(cfg, policy)  # --peft.*: LoRA, as stock lerobot-train wraps it
     ctx.preprocessor, ctx.postprocessor = make_pre_post_processors(policy_cfg=cfg.policy, dataset_stats=stats)
     accelerator.wait_for_everyone()
     ctx.policy = accelerator.prepare(policy)
@@ -221,7 +242,9 @@ def check_mining_memory(ctx: RunContext) -> None:
     from lerobot_anchors.anchors.memory import check_memory_limit
 
     mc = ctx.cc.miner
-    if not mc.memory_limit_gb or not (ctx.strategy.needs_mining or mc.measure_concentration):
+    if not mc.memory_limit_gb or not (
+        ctx.strategy.needs_mining or mc.measure_concentration or mc.independent_concentration
+    ):
         return
     dim = make_adapter(ctx.unwrapped).latent_dim
     for n in range(1, ctx.n_tasks):

@@ -36,6 +36,7 @@ def prepare_config(cfg) -> bool:
     the state is still read back.
     """
     cc = cfg.continual
+    map_save_freq(cfg)
     cc.validate()  # values first: fail before touching any data
     resuming = bool(cfg.resume)
     if cfg.resume:
@@ -63,6 +64,11 @@ def prepare_config(cfg) -> bool:
     from lerobot_anchors.stock_fields import check_stock_fields
 
     check_stock_fields(cfg)  # every stock field a continual run does not honour is refused, by name
+    from lerobot_anchors.train.hub import check_hub_config
+    from lerobot_anchors.train.peft import check_peft_config
+
+    check_peft_config(cfg)  # --peft.*: the peft extra, a pretrained policy, target modules
+    check_hub_config(cfg)  # --policy.push_to_hub / --save_checkpoint_to_hub: a repo id and the Hub
     if cfg.env is None and cc.eval.enable:
         raise ContinualConfigError(
             "--continual.eval.enable=true (the default) needs an env to evaluate in: pass --env.type=... "
@@ -75,6 +81,42 @@ def prepare_config(cfg) -> bool:
     if resuming:
         check_resume_config(Path(cfg.output_dir), cfg.to_dict())
     return resuming
+
+
+def _stock_default(name: str):
+    import dataclasses
+
+    from lerobot.configs.train import TrainPipelineConfig
+
+    return next(f.default for f in dataclasses.fields(TrainPipelineConfig) if f.name == name)
+
+
+def map_save_freq(cfg, argv: list[str] | None = None) -> None:
+    """Stock ``--save_freq=N`` is ``--continual.save_freq=N`` (a checkpoint every N steps inside each task).
+
+    A flag counts as given when it differs from its default; on ``--resume`` (the config comes from the
+    checkpoint, where both are stored equal) only the flags on the command line count. Both given and
+    different is an error naming both.
+    """
+    from lerobot_anchors.stock_fields import _cli_paths
+
+    cc = cfg.continual
+    stock_default = _stock_default("save_freq")
+    if cfg.resume:
+        given = _cli_paths(sys.argv[1:] if argv is None else argv)
+        stock_given, cont_given = "save_freq" in given, "continual.save_freq" in given
+    else:
+        stock_given, cont_given = cfg.save_freq != stock_default, cc.save_freq != 0
+    if not stock_given:
+        return
+    if cont_given and cc.save_freq != cfg.save_freq:
+        raise ContinualConfigError(
+            f"--save_freq={cfg.save_freq} and --continual.save_freq={cc.save_freq} disagree: --save_freq is "
+            "the stock name of --continual.save_freq (a checkpoint every N steps inside each task); pass one."
+        )
+    if cfg.save_freq < 0:
+        raise ContinualConfigError(f"--save_freq={cfg.save_freq} must be >= 0 (0: checkpoints at task ends only).")
+    cc.save_freq = int(cfg.save_freq)
 
 
 def _check_policy_for_strategy(cfg) -> None:
@@ -91,7 +133,7 @@ def _check_policy_for_strategy(cfg) -> None:
         if problem:
             raise ContinualConfigError(
                 f"--continual.sampler={strategy.name} needs a policy adapter for --policy.type={policy_type}: "
-                f"{problem}. Samplers that work with any policy: none, fixed, random."
+                f"{problem}. Samplers that work with any policy: none, fixed, random, joint."
             )
     if cc.miner.disagreement_threshold is None:
         cc.miner.disagreement_threshold = DEFAULT_DISAGREEMENT_THRESHOLD.get(policy_type, "heldout")

@@ -27,8 +27,11 @@ def _task_label(task: str, tasks: list[str], width: int = 40) -> str:
     return f"{tasks.index(task)}:{short}"
 
 
-def evaluate(ctx: RunContext, state: RunState, n: int) -> RunState:
-    """Evaluate after task ``n``; returns the state every rank continues with."""
+def evaluate(ctx: RunContext, state: RunState, n: int, *, out_dir=None) -> RunState:
+    """Evaluate after task ``n``; returns the state every rank continues with.
+
+    ``out_dir``: where ``eval.json`` goes (default: task ``n``'s folder; the joint run's own folder).
+    """
     cc = ctx.cc
     seen = ctx.order if cc.eval.all_tasks else ctx.order[: n + 1]
     if ctx.is_main:
@@ -64,7 +67,7 @@ def evaluate(ctx: RunContext, state: RunState, n: int) -> RunState:
                 state.loss[ctx.order.index(task)][n] = v
             results["heldout_loss"] = losses
         maybe_crash("eval", n)
-        atomic_write_json(ctx.task_dir(n) / "eval.json", results)
+        atomic_write_json((out_dir or ctx.task_dir(n)) / "eval.json", results)
         if ctx.tracker:
             log = {f"success/{t}": r["success"] for t, r in results.get("success", {}).items()}
             log.update({f"heldout_loss/{t}": v for t, v in results.get("heldout_loss", {}).items()})
@@ -104,9 +107,17 @@ def heldout_losses(ctx: RunContext, tasks, max_frames: int = 512) -> dict[str, f
 
 def write_results(ctx: RunContext, state: RunState) -> None:
     """Matrices, metrics and plots of everything evaluated so far."""
-    from lerobot_anchors.eval.metrics import all_metrics
-    from lerobot_anchors.eval.plots import plot_delta_histogram, plot_success_matrix, plot_task_curves
+    from lerobot_anchors.eval.metrics import all_metrics, heldout_loss_metrics
+    from lerobot_anchors.eval.plots import (
+        plot_delta_histogram,
+        plot_loss_matrix,
+        plot_success_matrix,
+        plot_task_curves,
+    )
 
+    if ctx.strategy.trains_jointly:
+        write_joint_results(ctx, state)
+        return
     c = state.matrix("success")
     done = sum(state.evaluated)
     atomic_write_json(ctx.cdir / "success_matrix.json", {"tasks": ctx.order, "matrix": c})
@@ -117,14 +128,10 @@ def write_results(ctx: RunContext, state: RunState) -> None:
     metrics: dict[str, Any] = {"tasks_evaluated": done, "complete": done == ctx.n_tasks}
     if ctx.cc.eval.enable and not np.isnan(np.diag(sub)).any():
         metrics.update(all_metrics(sub, ctx.order[:done]))
-    concs = []
-    for n in range(1, done):
-        stats = ctx.task_dir(n) / "buffer_stats.json"
-        if stats.exists():
-            concs.append(read_json(stats)["anchor_concentration"])
-    if concs:
-        metrics["anchor_concentration_per_task"] = concs
-        metrics["anchor_concentration"] = float(np.nanmean([np.nan if v is None else v for v in concs]))
+    loss = state.matrix("loss")[:done, :done]
+    if ctx.cc.eval.heldout_loss and np.isfinite(np.diag(loss)).all():
+        metrics["heldout_loss"] = heldout_loss_metrics(loss, ctx.order[:done])
+    metrics.update(concentration_metrics(ctx, done))
     atomic_write_json(ctx.cdir / "metrics.json", metrics)
     plots = ctx.cdir / "plots"
     try:
@@ -133,5 +140,97 @@ def write_results(ctx: RunContext, state: RunState) -> None:
             plot_task_curves(c, ctx.order, plots / "task_curves.png")
             if done > 1:
                 plot_delta_histogram(sub, plots / "delta_histogram.png")
+        if "heldout_loss" in metrics:  # with or without a simulator: the forgetting picture of a robot run
+            plot_loss_matrix(loss, ctx.order[:done], plots / "loss_matrix.png", title=f"{ctx.cc.sampler}: held-out loss")
     except Exception:  # noqa: BLE001 - a plot must never kill a training run
         logger.exception("plotting failed")
+
+
+def concentration_metrics(ctx: RunContext, done: int) -> dict[str, Any]:
+    """Per-boundary anchor concentrations from each ``buffer_stats.json`` and their means: against the
+    building mining (``anchor_concentration``) and against an independent one
+    (``anchor_concentration_independent``, with ``--continual.miner.independent_concentration``)."""
+    out: dict[str, Any] = {}
+    per: dict[str, list] = {"anchor_concentration": [], "anchor_concentration_independent": [], "top_anchor_overlap": []}
+    for n in range(1, done):
+        path = ctx.task_dir(n) / "buffer_stats.json"
+        if not path.exists():
+            continue
+        stats = read_json(path)
+        for key, values in per.items():
+            if key in stats:
+                values.append(stats[key])
+    for key, values in per.items():
+        finite = [v for v in values if v is not None and np.isfinite(v)]
+        if values:
+            out[f"{key}_per_task"] = values
+            out[key] = float(np.mean(finite)) if finite else None
+    return out
+
+
+#: Why the sequence metrics are absent from a joint run's metrics.json (written there, for readers).
+JOINT_UNDEFINED = (
+    "joint training has no task sequence: c[i, j] exists only for the final policy, so NBT, FWT, AUC, "
+    "task-task deltas and the forgetting forecast are not defined for this run"
+)
+
+
+def write_joint_results(ctx: RunContext, state: RunState) -> None:
+    """The joint reference's outputs: a one-row success matrix (the final policy on every task), its
+    average, the held-out losses, and metrics that say what this run is.
+
+    ``success_matrix.json``: ``{"tasks", "rows": ["joint (final)"], "matrix": [[c_0, ..., c_{N-1}]],
+    "joint_reference": true}``. ``metrics.json``: ``joint_reference``, ``complete``, ``success_per_task``,
+    ``average_success`` (the row's mean, the number the continual runs' final average is compared with),
+    ``total_steps``, and ``not_defined`` naming the sequence metrics with the reason (no NBT/FWT value is
+    written, not even null under those keys).
+    """
+    from lerobot_anchors.eval.metrics import _json_float
+    from lerobot_anchors.eval.plots import plot_success_matrix
+
+    last = ctx.n_tasks - 1
+    row = state.matrix("success")[:, last]
+    loss = state.matrix("loss")[:, last]
+    done = bool(state.evaluated[last])
+    atomic_write_json(
+        ctx.cdir / "success_matrix.json",
+        {"tasks": ctx.order, "rows": ["joint (final)"], "matrix": [row.tolist()], "joint_reference": True},
+    )
+    atomic_write_json(
+        ctx.cdir / "loss_matrix.json",
+        {"tasks": ctx.order, "rows": ["joint (final)"], "matrix": [loss.tolist()], "joint_reference": True},
+    )
+    if not done:
+        return
+    metrics: dict[str, Any] = {
+        "joint_reference": True,
+        "sampler": ctx.cc.sampler,
+        "tasks_evaluated": ctx.n_tasks,
+        "complete": True,
+        "total_steps": ctx.steps_per_task * ctx.n_tasks,
+        "task_names": list(ctx.order),
+        "not_defined": {"metrics": ["nbt", "fwt", "auc", "delta_pairs", "task_conflict_nbt"], "why": JOINT_UNDEFINED},
+    }
+    if ctx.cc.eval.enable and np.isfinite(row).all():
+        metrics["success_per_task"] = [_json_float(v) for v in row]
+        metrics["average_success"] = _json_float(float(row.mean()))
+    if ctx.cc.eval.heldout_loss and np.isfinite(loss).any():
+        metrics["heldout_loss_per_task"] = [_json_float(v) for v in loss]
+    atomic_write_json(ctx.cdir / "metrics.json", metrics)
+    if ctx.cc.eval.enable and np.isfinite(row).all():
+        try:
+            plot_success_matrix(
+                _joint_square(row),
+                ctx.order,
+                ctx.cdir / "plots" / "success_matrix.png",
+                title="joint reference: final success (last column)",
+            )
+        except Exception:  # noqa: BLE001 - a plot must never kill a training run
+            logger.exception("plotting failed")
+
+
+def _joint_square(row: np.ndarray) -> np.ndarray:
+    """The plot helpers draw square matrices: the joint row as the last column, NaN elsewhere."""
+    sq = np.full((len(row), len(row)), np.nan)
+    sq[:, -1] = row
+    return sq

@@ -103,10 +103,17 @@ def resolve_tasks(cfg, sources: list[Source]) -> tuple[list[str], dict[str, int]
 
 
 def build_task_frames(
-    tasks: list[str], where: dict[str, int], sources: list[Source], heldout: int, drop_last: int
+    tasks: list[str],
+    where: dict[str, int],
+    sources: list[Source],
+    heldout: int,
+    drop_last: int,
+    episodes: list[int] | None = None,
 ) -> dict[str, TaskFrames]:
     """Each task's training and held-out frames (global indices); the last ``drop_last`` frames of each
-    episode are not batch anchors (LeRobot's ``drop_n_last_frames``)."""
+    episode are not batch anchors (LeRobot's ``drop_n_last_frames``). ``episodes`` (``--dataset.episodes``)
+    restricts the episodes of the first dataset (``--dataset.repo_id``); datasets added with
+    ``--continual.datasets`` are used whole."""
     from lerobot_anchors.data.tasks import split_by_task
 
     out: dict[str, TaskFrames] = {}
@@ -115,7 +122,7 @@ def build_task_frames(
         if not mine:
             continue
         try:
-            split = split_by_task(s.meta, mine, heldout)
+            split = split_by_task(s.meta, mine, heldout, episodes=episodes if pos == 0 else None)
         except (ValueError, TypeError) as e:
             raise DataError(f"dataset '{s.repo_id}': {e}") from None
         ep_from = np.asarray(s.meta.episodes["dataset_from_index"], dtype=np.int64)

@@ -27,7 +27,8 @@ CKPT_STATE_FILE = "continual_state.json"
 # Fault-injection hooks for the tests. ``LEROBOT_ANCHORS_CRASH_AT=<point>`` kills the process (os._exit,
 # no cleanup, like a power cut) at that point; ``LEROBOT_ANCHORS_SIGNAL_AT=<point>`` sends the process a
 # real SIGTERM there. Points: ``step:<global step>`` (after that step's checkpoint, if any),
-# ``mining:<n>`` (boundary n mined, manifest not yet written), ``task_end:<n>`` (task n's checkpoint
+# ``mining:<n>`` (boundary n mined, manifest not yet written), ``push:<n>`` (boundary n's buffer exported,
+# not yet uploaded), ``task_end:<n>`` (task n's checkpoint
 # written, not yet evaluated), ``eval:<n>`` (rollouts done, results not yet written), ``eval_end:<n>``.
 CRASH_ENV = "LEROBOT_ANCHORS_CRASH_AT"
 SIGNAL_ENV = "LEROBOT_ANCHORS_SIGNAL_AT"
@@ -113,8 +114,10 @@ def read_run_json(path: Path, what: str):
 
 def _complete_checkpoint(ckpt: Path) -> dict | None:
     """The continual state of a checkpoint folder, or None when it is incomplete (killed mid-write)."""
-    needed = [ckpt / "pretrained_model" / "model.safetensors", ckpt / "training_state" / CKPT_STATE_FILE]
-    if not all(p.is_file() for p in needed):
+    pretrained = ckpt / "pretrained_model"
+    # Full weights, or the adapter of a --peft.* run (LeRobot writes one or the other).
+    has_weights = (pretrained / "model.safetensors").is_file() or (pretrained / "adapter_model.safetensors").is_file()
+    if not has_weights or not (ckpt / "training_state" / CKPT_STATE_FILE).is_file():
         return None
     try:
         info = read_json(ckpt / "training_state" / CKPT_STATE_FILE)
@@ -124,19 +127,23 @@ def _complete_checkpoint(ckpt: Path) -> dict | None:
     return info
 
 
-def newest_checkpoint(out: Path) -> Path | None:
-    """The newest complete step checkpoint under ``out/checkpoints`` (by global step)."""
+def complete_checkpoints(out: Path) -> list[Path]:
+    """Every complete step checkpoint folder under ``out/checkpoints``, oldest (lowest step) first."""
     root = out / "checkpoints"
     if not root.is_dir():
-        return None
-    best, best_step = None, -1
-    for d in root.iterdir():
-        if not d.name.isdigit() or d.is_symlink() or not d.is_dir():
-            continue
-        info = _complete_checkpoint(d)
-        if info is not None and int(d.name) > best_step:
-            best, best_step = d, int(d.name)
-    return best
+        return []
+    found = [
+        d
+        for d in root.iterdir()
+        if d.name.isdigit() and not d.is_symlink() and d.is_dir() and _complete_checkpoint(d) is not None
+    ]
+    return sorted(found, key=lambda d: int(d.name))
+
+
+def newest_checkpoint(out: Path) -> Path | None:
+    """The newest complete step checkpoint under ``out/checkpoints`` (by global step)."""
+    found = complete_checkpoints(out)
+    return found[-1] if found else None
 
 
 def relink_last(ckpt: Path, name: str = "last") -> None:
@@ -200,8 +207,15 @@ RESUME_SAFE_FIELDS: tuple[str, ...] = (
     "policy.pretrained_path",
     "policy.input_features",  # filled in from the dataset's features (compared through the dataset fields)
     "policy.output_features",
-    "policy.push_to_hub",
+    # Set by the LoRA wrap (train/peft.py) from --peft.*, which is compared; a resume that passes the
+    # base --policy.path again reads it back as false before the wrap.
+    "policy.use_peft",
+    "policy.push_to_hub",  # Hub pushes (train/hub.py) publish what was trained; they do not change it
     "policy.repo_id",
+    "policy.private",
+    "policy.tags",
+    "policy.license",
+    "save_checkpoint_to_hub",
     "log_freq",
     "save_freq",
     "save_checkpoint",
@@ -234,17 +248,38 @@ def _is_safe(field: str) -> bool:
     return any(field == s or field.startswith(s + ".") for s in RESUME_SAFE_FIELDS)
 
 
-def config_differences(saved: dict, current: dict) -> list[tuple[str, object, object]]:
-    """(field, stored value, new value) for every result-affecting field that differs."""
+def config_differences(
+    saved: dict, current: dict, defaults: dict | None = None
+) -> list[tuple[str, object, object]]:
+    """(field, stored value, new value) for every result-affecting field that differs.
+
+    ``defaults`` (flattened or nested, e.g. the default ``continual`` group) forgives a field the stored
+    config does not have when its new value is that default: a field added by a newer plugin release,
+    left at its default, behaves as the run did before it existed, so upgrading between a kill and its
+    resume is allowed; setting the new field to anything else is still a difference.
+    """
     a, b = _flatten(saved), _flatten(current)
+    d = _flatten(defaults or {})
     diffs = []
     for key in sorted(set(a) | set(b)):
         if _is_safe(key):
             continue
         old, new = a.get(key, "<absent>"), b.get(key, "<absent>")
+        if old == "<absent>" and key in d and new == d[key]:
+            continue
         if old != new:
             diffs.append((key, old, new))
     return diffs
+
+
+def _continual_defaults() -> dict:
+    """The default ``continual`` group as the stored config writes it (``{"continual": {...}}``)."""
+    import draccus
+
+    from lerobot_anchors.config import ContinualConfig
+    from lerobot_anchors.utils import to_jsonable
+
+    return {"continual": to_jsonable(draccus.encode(ContinualConfig()))}
 
 
 def check_resume_config(out: Path, current: dict) -> None:
@@ -260,7 +295,7 @@ def check_resume_config(out: Path, current: dict) -> None:
             )
         return  # killed before its config was written: nothing to compare against
     stored = read_run_json(stored_path, "the run's stored config")
-    diffs = config_differences(stored, to_jsonable(current))
+    diffs = config_differences(stored, to_jsonable(current), defaults=_continual_defaults())
     if diffs:
         lines = "; ".join(f"{k}: {old!r} -> {new!r}" for k, old, new in diffs[:20])
         more = f" (and {len(diffs) - 20} more)" if len(diffs) > 20 else ""
@@ -344,3 +379,10 @@ class SafeStop:
             t = torch.tensor([1.0 if flag else 0.0], device=accelerator.device)
             flag = bool(accelerator.reduce(t, reduction="sum").item() > 0)
         return flag
+
+
+def task_checkpoint_name(n: int, task: str) -> str:
+    """``task_01_push_the_block_to_the_right``: the link to task n's final checkpoint (for lerobot-eval)."""
+    from lerobot_anchors.utils import slugify
+
+    return f"task_{n:02d}_{slugify(task)}"

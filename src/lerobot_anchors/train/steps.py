@@ -23,6 +23,7 @@ from lerobot_anchors.train.state import (
     checkpoint_state,
     maybe_crash,
     relink_last,
+    task_checkpoint_name,
 )
 from lerobot_anchors.utils import RngPurpose, atomic_write_json, task_seed
 
@@ -58,7 +59,7 @@ def save(ctx: RunContext, state: RunState, n: int, step_in_task: int, optimizer,
         ckpt,
         step=global_step,
         cfg=ctx.cfg,
-        policy=ctx.unwrapped,
+        policy=ctx.accelerator.unwrap_model(ctx.policy),  # a PeftModel in --peft.* runs: LeRobot saves the adapter
         optimizer=optimizer,
         scheduler=scheduler,
         preprocessor=ctx.preprocessor,
@@ -73,14 +74,10 @@ def save(ctx: RunContext, state: RunState, n: int, step_in_task: int, optimizer,
         relink_last(ckpt)  # atomic, unlike a remove-then-link
         if step_in_task == ctx.steps_per_task:  # a stable name for each finished task's checkpoint
             relink_last(ckpt, name=task_checkpoint_name(n, ctx.order[n]))
+        from lerobot_anchors.train.hub import after_save
+
+        after_save(ctx, ckpt, n, task_finished=step_in_task == ctx.steps_per_task)  # --*push*_to_hub
     ctx.accelerator.wait_for_everyone()
-
-
-def task_checkpoint_name(n: int, task: str) -> str:
-    """``task_01_push_the_block_to_the_right``: the link to task n's final checkpoint (for lerobot-eval)."""
-    from lerobot_anchors.utils import slugify
-
-    return f"task_{n:02d}_{slugify(task)}"
 
 
 def train_task(ctx: RunContext, state: RunState, n: int, manifest, mining, resume: ResumePoint | None) -> None:
@@ -120,6 +117,7 @@ def train_task(ctx: RunContext, state: RunState, n: int, manifest, mining, resum
         num_batches=ctx.steps_per_task * world,
         start_batch=start_step * world,
     )
+    sampler = ctx.start_batches(sampler, plan, n)  # training batches: image transforms + streamed prefetch
     meters = {
         "loss": AverageMeter("loss", ":.3f", reduction="mean"),
         "grad_norm": AverageMeter("grdn", ":.3f"),
@@ -218,10 +216,19 @@ def check_finite_step(tracker, n: int, step: int, batch_index: int, indices) -> 
 
 
 def load_weights(ctx: RunContext, ckpt: Path) -> None:
+    """Resume: the weights of checkpoint ``ckpt`` (the LoRA adapter of a ``--peft.*`` run, whose base
+    weights are the frozen ``--policy.path`` ones), then the Hub pushes the stopped run left undone."""
     from safetensors.torch import load_file
 
-    weights = load_file(str(ckpt / "pretrained_model" / "model.safetensors"))
-    _, unexpected = ctx.unwrapped.load_state_dict(weights, strict=False)
-    if unexpected:
-        raise RuntimeError(f"checkpoint {ckpt} has unexpected weights {unexpected[:5]}")
+    from lerobot_anchors.train import hub, peft
+
+    pretrained = ckpt / "pretrained_model"
+    if peft.has_adapter(pretrained):
+        peft.load_adapter_weights(ctx.accelerator.unwrap_model(ctx.policy), pretrained)
+    else:
+        weights = load_file(str(pretrained / "model.safetensors"))
+        _, unexpected = ctx.unwrapped.load_state_dict(weights, strict=False)
+        if unexpected:
+            raise RuntimeError(f"checkpoint {ckpt} has unexpected weights {unexpected[:5]}")
     logging.info("Resumed weights from %s", ckpt)
+    hub.retry_pending(ctx)

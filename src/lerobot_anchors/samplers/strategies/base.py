@@ -117,8 +117,11 @@ class ReplayStrategy:
     mining_skips_disagreement: ClassVar[bool] = False
     #: Anchor concentration is measured over the buffer frames replayed most (MIR), not the whole buffer.
     concentration_from_replay_counts: ClassVar[bool] = False
-    #: False only for ``none``: no buffer, nothing replayed, no buffer flags apply.
+    #: False only for ``none`` and ``joint``: no buffer, nothing replayed, no buffer flags apply.
     replays: ClassVar[bool] = True
+    #: True only for ``joint``: the trainer trains once on every task's data (steps_per_task x tasks)
+    #: instead of task by task, and evaluates that one policy on every task.
+    trains_jointly: ClassVar[bool] = False
 
     def __init__(self, options: Any | None = None) -> None:
         self.options = options if options is not None else self.Options()

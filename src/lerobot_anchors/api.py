@@ -1,0 +1,645 @@
+"""Replay buffers and mixed batches for your own training loop (openpi-style scripts, custom accelerate loops).
+
+The continual trainer (``lerobot-train --continual.*``) owns the whole loop. If you have your own, this
+module gives you its two ingredients and nothing else:
+
+1. **the buffer** of a task boundary, built by any registered strategy (``anchor`` mines Memory Anchors
+   through the policy's adapter with the policy *as you pass it*, i.e. pi^{n-1});
+2. **the batches**: a ``torch.utils.data.DataLoader`` (or the batch sampler alone) whose batches mix the
+   current task's frames with replay frames, as LeRobot's own dataset items (delta-timestamp windows,
+   ``*_is_pad`` masks; collated like ``lerobot-train``'s loader, not yet preprocessed).
+
+It runs the trainer's own functions (task splits from :mod:`lerobot_anchors.train.sources`, mining from
+:mod:`lerobot_anchors.train.mining`, buffers from :mod:`lerobot_anchors.train.buffers`, the
+:class:`~lerobot_anchors.samplers.ReplayBatchSampler`), so for the same datasets, policy weights, flags and
+seed it builds the same manifests and the same batches as the CLI (``tests/test_own_data.py`` checks it
+against a ``lerobot-train`` run). Per-task outputs (manifest, mining report, latent PCA) are written in the
+CLI's layout under ``output_dir/continual/tasks/<NN>_<slug>/``, so ``lerobot-anchors-buffer
+--action=export --manifest=...`` can share them.
+
+Example (see ``examples/own_loop.py`` for a runnable one)::
+
+    from lerobot_anchors.api import ContinualReplay
+
+    replay = ContinualReplay(
+        "outputs/pretrained_model",  # a policy trained on the past tasks, or a PreTrainedPolicy
+        ["me/kitchen@data/kitchen"],  # LeRobotDatasets or 'repo_id@root'; tasks in any of them
+        tasks=["pick the cup", "open the drawer"],  # the training order (default: the dataset's)
+        sampler="anchor", budget=0.05, seed=0, output_dir="outputs/own_loop",
+    )
+    for n, task in enumerate(replay.order):
+        manifest = replay.build_buffer(n)  # boundary n: the past is tasks 0..n-1, mined with the policy now
+        for batch in replay.dataloader(n, batch_size=64, num_batches=1000):
+            loss, _ = replay.policy.forward(replay.preprocess(batch))
+            ...  # your backward / optimizer step
+
+Bad arguments raise :class:`~lerobot_anchors.errors.ContinualConfigError` (or ``ValueError``) before any
+frame is read; messages name the equivalent ``--continual.*`` flag, since the rules are the CLI's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+
+from lerobot_anchors.errors import ContinualConfigError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ContinualReplay", "load_policy"]
+
+DatasetLike = Any  # a LeRobotDataset, or "repo_id" / "repo_id@root"
+
+
+def load_policy(path: str | Path, dataset_meta: Any = None, *, device: str | None = None) -> tuple[Any, Any, Any]:
+    """``(policy, preprocessor, postprocessor)`` from a ``pretrained_model`` folder, as ``lerobot-eval`` loads it.
+
+    ``path`` is what ``lerobot-eval --policy.path=`` accepts, e.g. a continual run's
+    ``checkpoints/task_00_<slug>/pretrained_model``. The processors carry the normalisation statistics
+    the policy was trained with.
+    """
+    import lerobot.policies  # noqa: F401 - registers the policy types
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies import make_policy, make_pre_post_processors
+
+    path = Path(path)
+    if not (path / "config.json").is_file():
+        raise ValueError(
+            f"policy path {path} has no config.json; pass a pretrained_model folder (e.g. "
+            "<run>/checkpoints/task_00_<slug>/pretrained_model) or a PreTrainedPolicy."
+        )
+    cfg = PreTrainedConfig.from_pretrained(path)
+    cfg.pretrained_path = path
+    if device is not None:
+        cfg.device = device
+    policy = make_policy(cfg, ds_meta=dataset_meta)
+    overrides = {"device_processor": {"device": str(cfg.device)}} if device is not None else {}
+    pre, post = make_pre_post_processors(cfg, pretrained_path=str(path), preprocessor_overrides=overrides)
+    return policy, pre, post
+
+
+class _OneProcess:
+    """The few ``accelerate.Accelerator`` members the trainer's functions read, for one process.
+
+    Why not an ``Accelerator``: your loop may not use accelerate, and creating one configures global
+    state (device placement, mixed precision). Nothing here is distributed: every "rank" is this one.
+    """
+
+    num_processes = 1
+    process_index = 0
+
+    def __init__(self, device: Any) -> None:
+        self.device = device
+        self.is_main_process = True
+
+    def wait_for_everyone(self) -> None:
+        """Nothing to wait for in one process."""
+
+    def unwrap_model(self, model: Any) -> Any:
+        return model
+
+
+class ContinualReplay:
+    """The continual trainer's task splits, replay buffers and mixed batch streams, for your own loop.
+
+    Args:
+        policy: a LeRobot ``PreTrainedPolicy`` (trained in place by your loop: each :meth:`build_buffer`
+            uses its weights as they are then), or the path of a ``pretrained_model`` folder.
+        datasets: the past and new tasks' data: one or several ``LeRobotDataset`` objects (full datasets,
+            opened with the policy's delta timestamps, see :meth:`open_dataset`) or ``"repo_id@root"``
+            strings. Several datasets are concatenated like ``--dataset.repo_id`` + ``--continual.datasets``.
+        tasks: task strings in training order (``--continual.tasks``); default every task of the data, in
+            order of first appearance (``lerobot-anchors-tasks`` lists them).
+        preprocessor: the policy's preprocessor; default: the one saved with ``policy`` (a path), else one
+            made from the datasets' statistics (what ``lerobot-train`` does for a new policy).
+        postprocessor: the policy's postprocessor (unnormalises actions), only kept for saving checkpoints
+            that ``lerobot-eval`` loads; same default as ``preprocessor``.
+        sampler: a registered strategy name (``--continual.sampler``): none, fixed, random, anchor, ...
+        budget, unit: the buffer size (``--continual.buffer.budget/unit``).
+        replay_share: share of each batch drawn from the buffer (``--continual.replay_share``).
+        seed: the run seed (``--seed``): with the task index it fixes every draw.
+        heldout_episodes: episodes per task kept out of training (``--continual.heldout_episodes``).
+        order_seed: a seeded permutation of ``tasks`` (``--continual.order_seed``).
+        miner: ``--continual.miner.*`` fields, as a dict or a :class:`~lerobot_anchors.config.MinerConfig`.
+        options: the strategy's own options (``--continual.<sampler>.*``), e.g. ``{"anchor_share": 0.2}``.
+        output_dir: where per-task manifests and mining reports go (the CLI's ``<output_dir>/continual/``
+            layout); default a temporary folder removed by :meth:`close`.
+        resume: read back the manifests an earlier run left in ``output_dir`` instead of refusing them.
+        in_memory: serve windows from memory (``--continual.in_memory``); default: yes unless the data has
+            video features, which are then read through ``LeRobotDataset.__getitem__``.
+        progress: show progress bars while encoding and mining.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        datasets: DatasetLike | Sequence[DatasetLike],
+        *,
+        tasks: Sequence[str] | None = None,
+        preprocessor: Any = None,
+        postprocessor: Any = None,
+        sampler: str = "anchor",
+        budget: float = 0.05,
+        unit: str = "fraction",
+        replay_share: float = 0.5,
+        seed: int = 0,
+        heldout_episodes: int = 1,
+        order_seed: int | None = None,
+        miner: Mapping[str, Any] | Any = None,
+        options: Mapping[str, Any] | None = None,
+        output_dir: str | Path | None = None,
+        resume: bool = False,
+        in_memory: bool | None = None,
+        progress: bool = False,
+    ) -> None:
+        from lerobot_anchors.config import BufferConfig, ContinualConfig, MinerConfig
+        from lerobot_anchors.train.preflight import check_flags_apply
+
+        entries = list(datasets) if isinstance(datasets, (list, tuple)) else [datasets]
+        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
+            raise ValueError(f"seed={seed!r} must be an integer >= 0 (--seed).")
+        if not entries:
+            raise ValueError("datasets is empty: pass the LeRobotDataset(s) (or 'repo_id@root') of the tasks.")
+        self._tmp = None if output_dir is not None else tempfile.TemporaryDirectory(prefix="lerobot-anchors-")
+        out = Path(output_dir) if output_dir is not None else Path(self._tmp.name)
+
+        # The continual config, validated by the CLI's own rules (before any frame or weight is read).
+        if miner is None:
+            miner_cfg = MinerConfig()
+        elif isinstance(miner, MinerConfig):
+            miner_cfg = dataclasses.replace(miner)
+        else:
+            known = {f.name for f in dataclasses.fields(MinerConfig)}
+            unknown = sorted(set(miner) - known)
+            if unknown:
+                raise ContinualConfigError(f"miner has no field(s) {unknown}; its fields are {sorted(known)}.")
+            miner_cfg = MinerConfig(**dict(miner))
+        cc = ContinualConfig(
+            sampler=sampler,
+            tasks=list(tasks or []),
+            order_seed=order_seed,
+            buffer=BufferConfig(budget=budget, unit=unit),
+            replay_share=replay_share,
+            heldout_episodes=heldout_episodes,
+            miner=miner_cfg,
+            steps_per_task=1,
+        )
+        if options:
+            from lerobot_anchors.samplers.registry import get_strategy
+
+            try:
+                cls = get_strategy(sampler)
+            except KeyError as e:
+                raise ContinualConfigError(str(e.args[0])) from None
+            allowed = set(cls.option_fields())
+            unknown = sorted(set(options) - allowed)
+            if unknown:
+                raise ContinualConfigError(
+                    f"sampler {sampler!r} has no option(s) {unknown}; its options are {sorted(allowed) or 'none'}."
+                )
+            setattr(cc, sampler, cls.Options(**dict(options)))
+
+        # Metadata first: a wrong task fails before any frame or weight is read.
+        metas = [self._meta(e) for e in entries]
+        if not cc.tasks:  # every task of the data, in order of first appearance (as the CLI resolves them)
+            cc.tasks = list(dict.fromkeys(str(t) for m in metas for t in m.tasks.index))
+        policy_path = Path(policy) if isinstance(policy, (str, Path)) else None
+        if policy_path is not None:  # the type from config.json: validation before any weight is loaded
+            import json
+
+            config_file = policy_path / "config.json"
+            if not config_file.is_file():
+                raise ValueError(
+                    f"policy path {policy_path} has no config.json; pass a pretrained_model folder (e.g. "
+                    "<run>/checkpoints/task_00_<slug>/pretrained_model) or a PreTrainedPolicy."
+                )
+            policy_type = json.loads(config_file.read_text()).get("type")
+        else:
+            policy_type = policy.config.type
+        from lerobot_anchors.adapters import DEFAULT_DISAGREEMENT_THRESHOLD
+
+        if cc.miner.disagreement_threshold is None:
+            cc.miner.disagreement_threshold = DEFAULT_DISAGREEMENT_THRESHOLD.get(policy_type, "heldout")
+        cc.validate()
+        check_flags_apply(cc)
+        strategy = cc.strategy()
+        if strategy.needs_adapter:
+            from lerobot_anchors.adapters import adapter_dependency_error
+
+            problem = adapter_dependency_error(policy_type)
+            if problem:
+                raise ContinualConfigError(
+                    f"sampler={sampler} needs a policy adapter for policy type {policy_type!r}: {problem}. "
+                    "Samplers that work with any policy: none, fixed, random."
+                )
+        if not resume:
+            existing = sorted(out.glob("continual/tasks/*/buffer_manifest.json"))
+            if existing:
+                raise ContinualConfigError(
+                    f"output_dir={out} already holds buffer manifests ({existing[0]}, ...); pass a new "
+                    "output_dir, or resume=True to read them back."
+                )
+        if policy_path is not None:
+            policy, pre, post = load_policy(policy_path, metas[0])
+            preprocessor = preprocessor if preprocessor is not None else pre
+            postprocessor = postprocessor if postprocessor is not None else post
+        self.policy = policy
+        policy_cfg = policy.config
+
+        datasets_ = [self.open_dataset(e, policy_cfg) if isinstance(e, str) else e for e in entries]
+        for ds in datasets_:
+            self._check_dataset(ds, policy_cfg)
+        ctx = self._context(cc, strategy, datasets_, policy_cfg, out, seed, progress)
+        ctx.policy = policy
+        if preprocessor is None:
+            preprocessor, made_post = self._default_processors(policy_cfg, ctx.sources)
+            postprocessor = postprocessor if postprocessor is not None else made_post
+        ctx.preprocessor, ctx.postprocessor = preprocessor, postprocessor
+        if in_memory is None:
+            in_memory = not any(ds.meta.video_keys for ds in datasets_)
+        if in_memory:
+            from lerobot_anchors.data.windows import ConcatWindowDataset
+
+            ctx.data = ConcatWindowDataset(datasets_, progress=progress)
+        else:
+            import torch
+
+            ctx.data = torch.utils.data.ConcatDataset(datasets_)
+        self._ctx = ctx
+        self.policy_path = policy_path
+        self.manifests: dict[int, Any] = {}
+
+    # ── construction helpers ──────────────────────────────────────────────────────────────────────
+
+    @staticmethod
+    def _meta(entry: DatasetLike) -> Any:
+        """The metadata of a dataset entry (no frame is read)."""
+        if not isinstance(entry, str):
+            if not hasattr(entry, "meta"):
+                raise TypeError(
+                    f"datasets entries must be LeRobotDataset objects or 'repo_id@root', got {type(entry).__name__}."
+                )
+            return entry.meta
+        from lerobot.datasets import LeRobotDatasetMetadata
+
+        repo_id, _, root = entry.partition("@")
+        try:
+            return LeRobotDatasetMetadata(repo_id, root=root or None)
+        except Exception as e:  # noqa: BLE001 - re-raised naming the entry
+            raise ContinualConfigError(f"could not read dataset {entry!r}: {type(e).__name__}: {e}") from e
+
+    @staticmethod
+    def open_dataset(entry: str, policy_config: Any, **kwargs: Any) -> Any:
+        """``LeRobotDataset`` of ``"repo_id"`` / ``"repo_id@root"`` with the policy's delta timestamps."""
+        from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+        from lerobot.datasets.factory import resolve_delta_timestamps
+
+        repo_id, _, root = entry.partition("@")
+        meta = LeRobotDatasetMetadata(repo_id, root=root or None)
+        return LeRobotDataset(
+            repo_id,
+            root=root or None,
+            delta_timestamps=resolve_delta_timestamps(policy_config, meta),
+            video_backend=kwargs.pop("video_backend", "pyav"),
+            **kwargs,
+        )
+
+    @staticmethod
+    def _check_dataset(ds: Any, policy_config: Any) -> None:
+        from lerobot.datasets.factory import resolve_delta_timestamps
+
+        name = getattr(ds, "repo_id", "?")
+        if not hasattr(ds, "meta") or not hasattr(ds, "hf_dataset"):
+            raise TypeError(f"datasets entries must be LeRobotDataset objects or 'repo_id@root', got {type(ds).__name__}.")
+        if getattr(ds, "episodes", None) is not None:
+            raise ValueError(
+                f"dataset {name!r} was opened with episodes={ds.episodes}; pass the whole dataset: tasks and "
+                "held-out episodes are chosen from its metadata (tasks=..., heldout_episodes=...)."
+            )
+        want = resolve_delta_timestamps(policy_config, ds.meta)
+        if (ds.delta_timestamps or None) != (want or None):
+            raise ValueError(
+                f"dataset {name!r} has delta_timestamps {ds.delta_timestamps}, but the policy needs {want}: open it "
+                "with ContinualReplay.open_dataset('repo_id@root', policy.config) or "
+                "LeRobotDataset(..., delta_timestamps=resolve_delta_timestamps(policy.config, meta))."
+            )
+
+    @staticmethod
+    def _context(
+        cc: Any, strategy: Any, datasets: list[Any], policy_cfg: Any, out: Path, seed: int, progress: bool
+    ) -> Any:
+        import torch
+
+        from lerobot_anchors.data.tasks import GlobalFrames, check_same_features
+        from lerobot_anchors.train.context import RunContext
+        from lerobot_anchors.train.preflight import preflight
+        from lerobot_anchors.train.sources import Source, build_task_frames, resolve_tasks
+
+        metas = [ds.meta for ds in datasets]
+        if len(metas) > 1:
+            try:
+                check_same_features({ds.repo_id: ds.meta for ds in datasets})
+            except ValueError as e:
+                raise ContinualConfigError(f"datasets: {e}") from None
+        frames = GlobalFrames.from_metas(metas)
+        sources = [
+            Source(
+                ds.repo_id,
+                Path(ds.root) if ds.root else None,
+                getattr(ds, "revision", None),
+                ds.meta,
+                int(frames.frame_offsets[p]),
+                int(frames.episode_offsets[p]),
+            )
+            for p, ds in enumerate(datasets)
+        ]
+        order, where = resolve_tasks(SimpleNamespace(continual=cc), sources)
+        drop_last = getattr(policy_cfg, "drop_n_last_frames", 0) or 0
+        task_frames = build_task_frames(order, where, sources, cc.heldout_episodes, drop_last)
+        device = torch.device(str(getattr(policy_cfg, "device", None) or "cpu"))
+        ctx = RunContext(
+            cfg=SimpleNamespace(continual=cc, policy=policy_cfg, batch_size=cc.miner.batch_size, seed=None),
+            strategy=strategy,
+            order=order,
+            sources=sources,
+            global_frames=frames,
+            frames=task_frames,
+            steps_per_task=0,
+            seed=int(seed),
+            out=out,
+            accelerator=_OneProcess(device),
+            show_progress=progress,
+        )
+        ctx.lerobot_datasets = list(datasets)
+        preflight(ctx)  # every boundary's budget against its past, as the CLI checks before training
+        return ctx
+
+    @staticmethod
+    def _default_processors(policy_cfg: Any, sources: list[Any]) -> tuple[Any, Any]:
+        from lerobot.policies import make_pre_post_processors
+
+        stats = sources[0].meta.stats
+        if len(sources) > 1:
+            from lerobot.datasets.compute_stats import aggregate_stats
+
+            stats = aggregate_stats([s.meta.stats for s in sources])
+        return make_pre_post_processors(policy_cfg=policy_cfg, dataset_stats=stats)
+
+    # ── what the run is made of ───────────────────────────────────────────────────────────────────
+
+    @property
+    def seed(self) -> int:
+        return self._ctx.seed
+
+    @property
+    def order(self) -> list[str]:
+        """The task strings in training order."""
+        return list(self._ctx.order)
+
+    @property
+    def preprocessor(self) -> Any:
+        return self._ctx.preprocessor
+
+    @property
+    def postprocessor(self) -> Any:
+        return self._ctx.postprocessor
+
+    def save_checkpoint(self, path: str | Path) -> Path:
+        """Save :attr:`policy` and its processors to ``path`` (a ``pretrained_model`` folder that
+        ``lerobot-eval --policy.path=`` and :func:`load_policy` load)."""
+        path = Path(path)
+        self.policy.save_pretrained(path)
+        for proc in (self._ctx.preprocessor, self._ctx.postprocessor):
+            if proc is not None:
+                proc.save_pretrained(path)
+        return path
+
+    @property
+    def strategy(self) -> Any:
+        """The :class:`~lerobot_anchors.samplers.strategies.base.ReplayStrategy` building the buffers."""
+        return self._ctx.strategy
+
+    @property
+    def data(self) -> Any:
+        """The dataset the batches are read from, indexed by global frame index."""
+        return self._ctx.data
+
+    @property
+    def output_dir(self) -> Path:
+        return self._ctx.out
+
+    def task_index(self, task: int | str) -> int:
+        """Position of ``task`` (a task string or an index) in the training order."""
+        if isinstance(task, str):
+            if task not in self._ctx.order:
+                raise KeyError(f"task {task!r} is not in the training order {self._ctx.order}.")
+            return self._ctx.order.index(task)
+        n = int(task)
+        if not 0 <= n < self._ctx.n_tasks:
+            raise IndexError(f"task index {n} is outside [0, {self._ctx.n_tasks}) (tasks: {self._ctx.order}).")
+        return n
+
+    def frames(self, task: int | str) -> Any:
+        """The task's :class:`~lerobot_anchors.train.sources.TaskFrames` (global training / held-out indices)."""
+        return self._ctx.frames[self._ctx.order[self.task_index(task)]]
+
+    def past(self, task: int | str) -> Any:
+        """:class:`~lerobot_anchors.samplers.PastData` at boundary ``task``: the training frames of every
+        earlier task (held-out episodes excluded), what the strategies draw the buffer from."""
+        return self._ctx.past_data(self.task_index(task))
+
+    def task_dir(self, task: int | str) -> Path:
+        """``<output_dir>/continual/tasks/<NN>_<slug>``: the task's manifest and mining report."""
+        return self._ctx.task_dir(self.task_index(task))
+
+    # ── hook 1: the buffer ────────────────────────────────────────────────────────────────────────
+
+    def build_buffer(self, task: int | str) -> Any:
+        """The replay :class:`~lerobot_anchors.samplers.BufferManifest` for training ``task``.
+
+        Boundary ``n`` replays tasks ``0 .. n-1``; mining strategies encode and probe them with
+        :attr:`policy` as it is *now* (call this before training task ``n``, after training ``n-1``).
+        The strategy's previous manifest (FixedER and GSS extend it) is the one this object built for
+        ``n - 1``. The manifest is saved to :meth:`task_dir` (with the mining report for mining
+        strategies); one already there (``resume=True``) is read back, not rebuilt.
+        """
+        from lerobot_anchors.train.buffers import build_buffer, load_manifest
+
+        n = self.task_index(task)
+        previous = self.manifests.get(n - 1)
+        if previous is None and n > 0:
+            previous = load_manifest(self._ctx, n - 1)
+        manifest, _ = build_buffer(self._ctx, n, previous)
+        self.manifests[n] = manifest
+        return manifest
+
+    # ── hook 2: the batches ───────────────────────────────────────────────────────────────────────
+
+    def batch_sampler(
+        self,
+        task: int | str,
+        *,
+        batch_size: int,
+        num_batches: int,
+        manifest: Any = None,
+        start_batch: int = 0,
+        optimizer: Any = None,
+    ) -> Iterator[list[int]]:
+        """Global frame indices of each mixed batch of ``task`` (current-task frames first, then replay).
+
+        Batch ``b`` is a pure function of (seed, task, b, manifest): what the CLI's batch ``b`` of this task
+        holds for the same flags (one process; with N processes the CLI's rank r trains batches
+        ``b % N == r``). ``start_batch`` resumes mid-task. For strategies that pick the replay frames per
+        step from the policy (``mir``), pass the ``optimizer`` (its learning rate enters the selection) and
+        read the batches in step with training (no prefetching workers).
+        """
+        from lerobot_anchors.samplers import ReplayBatchSampler
+
+        n = self.task_index(task)
+        manifest = manifest if manifest is not None else self.manifests.get(n)
+        if manifest is None:
+            raise ValueError(f"no buffer for task {n} yet: call build_buffer({n}) first (or pass manifest=).")
+        replay = np.asarray(manifest.indices, dtype=np.int64)
+        plan = self.strategy.replay_plan(batch_size, self._ctx.cc.replay_share, len(replay))
+        sampler = ReplayBatchSampler(
+            self.frames(n).train,
+            replay,
+            plan.batch_size,
+            plan.replay_share,
+            seed=self.seed,
+            task_index=n,
+            num_batches=num_batches,
+            start_batch=start_batch,
+        )
+        if not plan.selects:
+            return sampler
+        if optimizer is None:
+            raise ValueError(
+                f"sampler {self.strategy.name!r} selects each step's replay frames with the policy and the "
+                "learning rate: pass optimizer=<your torch optimizer> to batch_sampler/dataloader."
+            )
+        return _SelectingSampler(sampler, plan, self, n, optimizer)
+
+    def dataloader(
+        self,
+        task: int | str,
+        *,
+        batch_size: int,
+        num_batches: int,
+        manifest: Any = None,
+        start_batch: int = 0,
+        num_workers: int = 0,
+        optimizer: Any = None,
+        pin_memory: bool = False,
+    ) -> Any:
+        """A ``DataLoader`` over LeRobot's dataset items in the mixed batches of :meth:`batch_sampler`.
+
+        Batches are collated LeRobot items (float images in [0, 1], windows, ``*_is_pad``, ``task``
+        strings, global ``index``), not yet preprocessed: pass them through :meth:`preprocess` (the
+        policy's normaliser) as ``lerobot-train`` does. In memory, a batch is one vectorised gather
+        (``num_workers`` is ignored); streamed (video, ``in_memory=False``), ``num_workers`` decode in
+        parallel like stock ``lerobot-train``.
+        """
+        import torch
+
+        sampler = self.batch_sampler(
+            task,
+            batch_size=batch_size,
+            num_batches=num_batches,
+            manifest=manifest,
+            start_batch=start_batch,
+            optimizer=optimizer,
+        )
+        data = self._ctx.data
+        if hasattr(data, "get_batch"):
+            from lerobot_anchors.data.windows import make_batch_loader
+
+            return make_batch_loader(data, sampler, pin_memory=pin_memory)
+        if isinstance(sampler, _SelectingSampler) and num_workers:
+            raise ValueError("per-step replay selection reads batches in step with training: use num_workers=0.")
+        return torch.utils.data.DataLoader(
+            data,
+            batch_sampler=sampler,
+            num_workers=num_workers,
+            pin_memory=pin_memory,
+            persistent_workers=num_workers > 0,
+        )
+
+    def preprocess(self, batch: dict) -> dict:
+        """The policy's preprocessor applied to a raw batch (uint8 cameras become float first)."""
+        from lerobot_anchors.adapters.encode import uint8_images_to_float
+
+        return self._ctx.preprocessor(uint8_images_to_float(batch))
+
+    def batch(self, indices: Sequence[int] | np.ndarray) -> dict:
+        """The preprocessed batch of these global frames, exactly as a CLI training step sees it."""
+        return self._ctx.batch_from_indices(list(np.asarray(indices, dtype=np.int64)))
+
+    def train_seed(self, task: int | str) -> int:
+        """The torch seed the CLI sets before training ``task`` (``torch.manual_seed`` it to match)."""
+        from lerobot_anchors.utils import RngPurpose, task_seed
+
+        return task_seed(self.seed, self.task_index(task), RngPurpose.TRAIN_TORCH)
+
+    # ── forgetting without a simulator ────────────────────────────────────────────────────────────
+
+    def heldout_losses(self, tasks: Sequence[int | str] | None = None, *, batch_size: int = 64) -> dict[str, float]:
+        """The policy's behaviour-cloning loss on each task's held-out episodes (a column of the CLI's
+        ``loss_matrix.json``; seeded, so repeated calls agree)."""
+        from lerobot_anchors.train.results import heldout_losses
+
+        names = [self._ctx.order[self.task_index(t)] for t in (tasks if tasks is not None else self._ctx.order)]
+        self._ctx.cfg.batch_size = int(batch_size)
+        return heldout_losses(self._ctx, names)
+
+    def close(self) -> None:
+        """Remove the temporary output folder (when no ``output_dir`` was given)."""
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    def __enter__(self) -> ContinualReplay:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class _SelectingSampler:
+    """Batches whose replay part a strategy picks per step (MIR): candidates drawn by the sampler, then
+    ``strategy.select_replay`` with the policy as it is at that step, as the CLI's step loop does."""
+
+    def __init__(self, sampler: Any, plan: Any, replay: ContinualReplay, n: int, optimizer: Any) -> None:
+        self.sampler, self.plan, self.replay, self.n, self.optimizer = sampler, plan, replay, n, optimizer
+
+    def __len__(self) -> int:
+        return len(self.sampler)
+
+    def __iter__(self) -> Iterator[list[int]]:
+        from lerobot_anchors.samplers.strategies.base import StepReplay
+
+        ctx = self.replay._ctx
+        tools = ctx.policy_tools()
+        for b, indices in zip(range(self.sampler.start_batch, self.sampler.num_batches), self.sampler):
+            arr = np.asarray(indices, dtype=np.int64)
+            current, candidates = arr[: self.plan.n_current], arr[self.plan.n_current :]
+            chosen = ctx.strategy.select_replay(
+                StepReplay(
+                    task_index=self.n,
+                    batch_index=b,
+                    seed=ctx.seed,
+                    current=current,
+                    candidates=candidates,
+                    n_select=self.plan.n_replay,
+                    lr=float(self.optimizer.param_groups[0]["lr"]),
+                    tools=tools,
+                )
+            )
+            yield [*current.tolist(), *np.asarray(chosen, dtype=np.int64).tolist()]

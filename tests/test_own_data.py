@@ -1,0 +1,220 @@
+"""A user's own data, end to end: no simulator, camera observations, the own-loop API against the CLI.
+
+* ``test_own_data_workflow_on_a_camera_dataset_without_env`` is the worked example of
+  ``docs/your-own-data.md`` at tiny sizes: a generated camera dataset (what ``lerobot-record`` writes, minus
+  the robot), its tasks listed, a two-task ``anchor`` run with no ``--env.*`` at all and evaluation off,
+  the held-out loss matrix and metrics, per-task checkpoints, and the buffer exported for sharing.
+* ``test_own_loop_example_matches_the_cli`` runs ``examples/own_loop.py`` (a plain torch loop over
+  :mod:`lerobot_anchors.api`) from the CLI's task-0 checkpoint and checks that it builds the CLI's buffer
+  manifest and replays the CLI's frames, over LeRobot's own dataset items.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import TINY_POLICY, TINY_TASKS, cli_env, make_lowdim_dataset
+
+from lerobot_anchors.samplers import BufferManifest
+
+pytestmark = pytest.mark.slow  # real datasets, policies and CLI subprocesses
+
+BIN = Path(sys.executable).parent
+REPO = Path(__file__).resolve().parents[1]
+
+# The generator's camera mode. Today it writes the camera as parquet images; once the suites can write
+# LeRobot video (issue 15), switch the dataset to video here (e.g. add the suite's video option).
+CAMERA_SUITE_OPTIONS = {"obs_type": "pixels_agent_pos", "image_size": 64}
+CAMERA_TASKS = ["push_left", "push_right"]
+
+# A diffusion policy with a camera, small enough for a CPU test: ResNet18 without pretrained weights
+# (offline), group norm, 56 px crops of the 64 px camera (the layer4 map stays 2x2), 8 keypoints.
+TINY_CAMERA_POLICY = [
+    *TINY_POLICY,
+    "--policy.crop_shape=[56,56]",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.use_group_norm=true",
+    "--policy.spatial_softmax_num_keypoints=8",
+]
+
+
+def _run(*cmd: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run(list(cmd), env=cli_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def _read(path: Path):
+    return json.loads(path.read_text())
+
+
+def test_own_data_workflow_on_a_camera_dataset_without_env(tmp_path, capsys):
+    from lerobot_anchors.cli.buffer import main as buffer_main
+    from lerobot_anchors.cli.generate import main as generate_main
+    from lerobot_anchors.cli.tasks import main as tasks_main
+
+    data = tmp_path / "my_robot_data"
+    assert generate_main([
+        "--suite=fetch_goals", f"--tasks=[{','.join(CAMERA_TASKS)}]", "--episodes_per_task=3",
+        "--repo_id=local/my_robot", f"--root={data}", f"--suite_options={json.dumps(CAMERA_SUITE_OPTIONS)}",
+        "--hold_steps=2", "--progress=false",
+    ]) == 0
+    capsys.readouterr()
+
+    # 1. list the tasks (docs: "Which tasks are in my dataset?")
+    assert tasks_main(["--dataset.repo_id=local/my_robot", f"--dataset.root={data}", "--json=true"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    assert listing["datasets"][0]["cameras"] == ["observation.image"]
+    tasks = [t["task"] for t in listing["tasks"]]
+    assert len(tasks) == 2 and all(t["episodes"] == 3 and t["train_episodes"] == 2 for t in listing["tasks"])
+
+    # 2. a continual run without a simulator: no --env.*, evaluation off, forgetting from held-out losses
+    out = tmp_path / "run"
+    res = _run(
+        str(BIN / "lerobot-train"),
+        "--dataset.repo_id=local/my_robot", f"--dataset.root={data}", "--dataset.use_imagenet_stats=false",
+        *TINY_CAMERA_POLICY,
+        "--continual.sampler=anchor",
+        f"--continual.tasks=[{','.join(tasks)}]",
+        "--continual.eval.enable=false",
+        "--continual.heldout_episodes=1",
+        "--continual.buffer.budget=0.3",
+        "--continual.miner.k=3",
+        "--continual.steps_per_task=2",
+        "--batch_size=4", "--log_freq=0", "--seed=3",
+        f"--output_dir={out}",
+    )
+    assert res.returncode == 0, res.stderr[-4000:]
+    cdir = out / "continual"
+    assert _read(cdir / "config.json").get("env") is None  # no simulator anywhere
+    loss = _read(cdir / "loss_matrix.json")
+    assert loss["tasks"] == tasks
+    m = np.array([[np.nan if v is None else v for v in row] for row in loss["matrix"]], dtype=float)
+    assert np.isfinite(m[0, 0]) and np.isfinite(m[:, 1]).all() and np.isnan(m[1, 0])  # task i after task j
+    metrics = _read(cdir / "metrics.json")
+    assert metrics["complete"] is True and metrics["tasks_evaluated"] == 2
+    assert "fwt" not in metrics  # no success matrix without a simulator
+    hl = metrics["heldout_loss"]  # the NBT-style summary of the loss matrix
+    assert hl["loss_nbt_per_task"][0] == pytest.approx(m[0, 1] - m[0, 0])
+    assert hl["loss_nbt"] == pytest.approx(m[0, 1] - m[0, 0])
+    assert (cdir / "plots" / "loss_matrix.png").stat().st_size > 0
+    success = _read(cdir / "success_matrix.json")["matrix"]
+    assert all(v is None for row in success for v in row)
+    manifest = BufferManifest.load(next((cdir / "tasks").glob("01_*")) / "buffer_manifest.json")
+    assert len(manifest) > 0 and "anchor" in set(manifest.reasons.tolist())
+    assert (next((cdir / "tasks").glob("01_*")) / "mining_report.json").is_file()
+
+    # 3. per-task checkpoints with stable names: what `lerobot-eval --policy.path=` takes on the robot
+    named = sorted(p.name for p in (out / "checkpoints").glob("task_*"))
+    assert named == ["task_00_push_the_block_to_the_left", "task_01_push_the_block_to_the_right"]
+    for name in named:
+        assert (out / "checkpoints" / name / "pretrained_model" / "model.safetensors").is_file()
+        assert (out / "checkpoints" / name / "pretrained_model" / "policy_preprocessor.json").is_file()
+
+    # 4. share the task-1 buffer as a LeRobot dataset (camera frames included)
+    export = tmp_path / "shared_buffer"
+    assert buffer_main([
+        "--action=export", f"--run_dir={out}", "--task=1", "--repo_id=local/my_robot_buffer", f"--root={export}",
+    ]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["selected_frames"] == len(manifest)
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    assert "observation.image" in LeRobotDatasetMetadata("local/my_robot_buffer", root=export).camera_keys
+
+
+def _import_example():
+    spec = importlib.util.spec_from_file_location("own_loop", REPO / "examples" / "own_loop.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_own_loop_example_matches_the_cli(tmp_path):
+    data = tmp_path / "tiny"
+    make_lowdim_dataset(data, "local/tiny_own", episodes_per_task=3, length=24)
+    tasks = TINY_TASKS[:2]
+    shared = ["--budget=0.3", "--seed=7", "--batch_size=8", "--steps_per_task=3"]
+    cli = tmp_path / "cli"
+    res = _run(
+        str(BIN / "lerobot-train"),
+        "--dataset.repo_id=local/tiny_own", f"--dataset.root={data}", *TINY_POLICY,
+        "--continual.sampler=anchor", f"--continual.tasks=[{','.join(tasks)}]", "--continual.eval.enable=false",
+        "--continual.buffer.budget=0.3", "--continual.miner.k=3", "--continual.steps_per_task=3",
+        "--batch_size=8", "--log_freq=0", "--seed=7", f"--output_dir={cli}",
+    )
+    assert res.returncode == 0, res.stderr[-4000:]
+    task0 = next((cli / "checkpoints").glob("task_00_*")) / "pretrained_model"
+
+    own = tmp_path / "own"
+    example = _import_example()
+    assert example.main([
+        f"--dataset=local/tiny_own@{data}", f"--tasks={'|'.join(tasks)}", f"--policy_path={task0}",
+        "--first_task=1", "--sampler=anchor", "--miner_k=3", f"--output_dir={own}", *shared,
+    ]) == 0
+
+    cli_dir = next((cli / "continual" / "tasks").glob("01_*"))
+    own_dir = own / "continual" / "tasks" / cli_dir.name
+    ours, theirs = BufferManifest.load(own_dir / "buffer_manifest.json"), BufferManifest.load(cli_dir / "buffer_manifest.json")
+    assert len(theirs) > 0 and "anchor" in set(theirs.reasons.tolist())
+    assert ours.equals(theirs)  # same frames, reasons, anchor scores, from pi^0 and the same seed
+    record = _read(own_dir / "own_loop.json")
+    counts = _read(cli_dir / "replay_counts.json")  # what the CLI's 3 batches replayed
+    assert record["replay_counts"] == {"indices": counts["indices"], "counts": counts["counts"]}
+    assert sum(counts["counts"]) == 3 * 4  # 3 batches x round(0.5 * 8)
+    assert all(np.isfinite(record["losses"])) and set(record["heldout_losses"]) == set(tasks)
+    assert any((own / "checkpoints").glob("task_01_*/pretrained_model/model.safetensors"))
+
+    # the API's batches are LeRobot's own items, current-task frames first, then the buffer's
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from torch.utils.data import default_collate
+
+    from lerobot_anchors.api import ContinualReplay
+
+    with ContinualReplay(
+        str(task0), [f"local/tiny_own@{data}"], tasks=tasks, sampler="anchor", budget=0.3, seed=7, miner={"k": 3},
+    ) as replay:  # (the CLI's manifest passed in: the example above already checked the mining)
+        batch = next(iter(replay.dataloader(1, batch_size=8, num_batches=3, manifest=theirs)))
+        assert batch["index"].tolist() == record["first_batches"][0]
+        first = batch["index"].tolist()
+        assert set(first[:4]) <= set(replay.frames(1).train.tolist()) and set(first[4:]) <= set(theirs.indices.tolist())
+        ds = LeRobotDataset("local/tiny_own", root=data, delta_timestamps=resolve_delta_timestamps(
+            replay.policy.config, replay.data.datasets[0].meta))
+        want = default_collate([ds[i] for i in first])
+        for key, value in want.items():
+            if isinstance(value, torch.Tensor):
+                torch.testing.assert_close(batch[key], value, rtol=0, atol=0, msg=key)
+        assert batch["task"] == want["task"]
+
+
+def test_api_refuses_bad_input_before_reading_frames(tiny_dataset, tmp_path):
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_anchors.api import ContinualReplay
+    from lerobot_anchors.errors import ContinualConfigError
+
+    repo_id, root = tiny_dataset
+    example = _import_example()
+    policy = example.small_diffusion_policy(f"{repo_id}@{root}")
+    entry = f"{repo_id}@{root}"
+    with pytest.raises(ContinualConfigError, match="continual.tasks names \\['fly'\\]"):
+        ContinualReplay(policy, [entry], tasks=["fly"])
+    with pytest.raises(ContinualConfigError, match="anchor_share"):
+        ContinualReplay(policy, [entry], options={"anchor_share": 2.0})
+    with pytest.raises(ContinualConfigError, match="no option"):
+        ContinualReplay(policy, [entry], sampler="random", options={"anchor_share": 0.2})
+    used = tmp_path / "used" / "continual" / "tasks" / "01_x"
+    used.mkdir(parents=True)
+    (used / "buffer_manifest.json").write_text("{}")
+    with pytest.raises(ContinualConfigError, match="already holds buffer manifests"):
+        ContinualReplay(policy, [entry], output_dir=tmp_path / "used")
+    with pytest.raises(ValueError, match="delta_timestamps"):
+        ContinualReplay(policy, [LeRobotDataset(repo_id, root=root)])
+    assert isinstance(policy.config, DiffusionConfig)
