@@ -65,15 +65,12 @@ def video_cache_bytes(meta: Any, n_frames: int) -> int:
 
 
 def available_memory_bytes() -> int:
-    """Memory the OS reports as available now (``MemAvailable``), or the physical memory if unknown."""
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    """Memory the OS reports as available now (the miner's reading, :mod:`lerobot_anchors.anchors.memory`),
+    or the physical memory if the OS reports none."""
+    from lerobot_anchors.anchors.memory import available_memory_bytes as reported
+
+    avail = reported()
+    return avail if avail is not None else int(os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
 
 
 def _decode_job(job: _Job) -> tuple[str, np.ndarray, np.ndarray]:
