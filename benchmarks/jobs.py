@@ -52,7 +52,13 @@ STUDY_CPU_POLICY: list[str] = [
     *(f for f in CPU_POLICY if not f.startswith("--policy.down_dims=")),
     "--policy.down_dims=[32,64,128]",
 ]
-# The same, at GPU scale (the paper's U-Net width); pass --scale=gpu to the studies.
+# GPU scale, camera observations: the paper's diffusion policy (ResNet-18 vision backbone, trained from
+# scratch because there is no hub here, group norm as LeRobot requires for from-scratch backbones, the
+# paper's [256,512,1024] U-Net, ~77 M parameters) on 84 px camera frames cropped to 76 px (random crop in
+# training, centre crop in eval, as LeRobot's PushT recipe crops 96 -> 84). Pass --scale=gpu to the studies;
+# benchmarks/gpu_study.py runs a 3-task study with it in under 10 minutes (docs/gpu.md). NOT RUN ON A GPU YET.
+GPU_IMAGE_SIZE = 84
+GPU_CROP = 76
 GPU_POLICY: list[str] = [
     "--policy.type=diffusion",
     "--policy.device=cuda",
@@ -64,7 +70,24 @@ GPU_POLICY: list[str] = [
     "--policy.down_dims=[256,512,1024]",
     "--policy.noise_scheduler_type=DDIM",
     "--policy.num_inference_steps=10",
+    "--policy.vision_backbone=resnet18",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.use_group_norm=true",
+    f"--policy.crop_shape=[{GPU_CROP},{GPU_CROP}]",
 ]
+# Dataset flags every camera run needs: the continual trainer normalises cameras with the dataset's own
+# statistics (ImageNet statistics are for pretrained backbones).
+GPU_DATA_FLAGS: list[str] = ["--dataset.use_imagenet_stats=false"]
+# Per suite: the generator's camera options (lerobot-anchors-generate --suite_options=... --video=true)
+# and the matching env flags (the env must render the same frames the dataset holds).
+GPU_CAMERA_SUITE_OPTIONS: dict[str, dict] = {
+    "fetch_goals": {"obs_type": "pixels_agent_pos", "image_size": GPU_IMAGE_SIZE},
+    "metaworld_pairs": {"obs_type": "pixels_agent_pos", "render_size": GPU_IMAGE_SIZE},
+}
+GPU_CAMERA_ENV_FLAGS: dict[str, list[str]] = {
+    "fetch_goals": ["--env.obs_type=pixels_agent_pos", f"--env.image_size={GPU_IMAGE_SIZE}"],
+    "metaworld_pairs": ["--env.obs_type=pixels_agent_pos", f"--env.render_size={GPU_IMAGE_SIZE}"],
+}
 
 
 @dataclass

@@ -60,7 +60,17 @@ from lerobot_anchors.eval.stats import (
 )
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/ is a folder of scripts, not a package
-from jobs import GPU_POLICY, STUDY_CPU_POLICY, Job, load_run, run_jobs, tracking_off  # noqa: E402
+from jobs import (  # noqa: E402
+    GPU_CAMERA_ENV_FLAGS,
+    GPU_CAMERA_SUITE_OPTIONS,
+    GPU_DATA_FLAGS,
+    GPU_POLICY,
+    STUDY_CPU_POLICY,
+    Job,
+    load_run,
+    run_jobs,
+    tracking_off,
+)
 
 SUITES = {
     # short name -> training tasks (also the env.task vocabulary)
@@ -70,9 +80,30 @@ SUITES = {
 }
 SUITE_ENV = {"fetch_goals_carry": "fetch_goals"}  # suites that are a task selection of another env
 SCALES = {
-    "cpu": {"policy": STUDY_CPU_POLICY, "steps": 5000, "episodes": 50, "eval_episodes": 100, "batch_size": 64},
-    "gpu": {"policy": GPU_POLICY, "steps": 5000, "episodes": 100, "eval_episodes": 100, "batch_size": 64},
+    # The competent configuration (docs/results/competence_fetch_goals.md): sequential fine-tuning with
+    # 3000 steps per task and 50 demos reaches FWT 0.91 (0.78 / 0.98 / 0.98, 100 episodes each).
+    "cpu": {"policy": STUDY_CPU_POLICY, "steps": 3000, "episodes": 50, "eval_episodes": 100, "batch_size": 64},
+    # Camera observations, the paper's ResNet-18 diffusion policy (benchmarks/jobs.py, docs/gpu.md); "camera"
+    # and "env_flags" are per env type, "video": the dataset stores the camera as MP4. Not run on a GPU yet.
+    "gpu": {
+        "policy": [*GPU_POLICY, *GPU_DATA_FLAGS],
+        "steps": 5000,
+        "episodes": 100,
+        "eval_episodes": 100,
+        "batch_size": 64,
+        "video": True,
+        "camera": GPU_CAMERA_SUITE_OPTIONS,
+        "env_flags": GPU_CAMERA_ENV_FLAGS,
+    },
 }
+# Step 2 of the studies (docs/results/step2_fetch_goals_carry.md): compare 4 chunk steps from the current
+# frame (--continual.miner.disagreement_steps) and keep the top 10 % of the overlap set
+# (--continual.miner.disagreement_threshold=top_share). On the carry tasks with language conditioning this
+# is the setting whose disagreement set and anchors lie in the goal-dependent frames; with the whole chunk,
+# or with mu + 2 sigma at any window, step 2 passes (nearly) the whole overlap set and the anchors are
+# episode-start frames. 0 / "heldout" is the paper's diffusion setting.
+DISAGREEMENT_STEPS = 4
+DISAGREEMENT_RULE = "top_share"
 FRAMES = 50  # the "fixed frame count" budget (the paper's 1000 memories, scaled to ~700-frame tasks)
 SEED0 = 1000  # scored runs: seeds 1000, 1001, ...
 REF_SEED0 = 1100  # reference RandER runs: seeds 1100, 1101, ... (never a scored seed)
@@ -297,6 +328,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--pair_method", default="bootstrap", choices=("bootstrap", "permutation"))
     p.add_argument("--joint", default="auto", choices=("auto", "on", "off"), help="the joint reference row")
     p.add_argument("--conditioning", default="onehot", choices=("onehot", "language"))
+    p.add_argument(
+        "--disagreement_steps",
+        type=int,
+        default=DISAGREEMENT_STEPS,
+        help="--continual.miner.disagreement_steps of every run: chunk steps step 2 compares from the current "
+        "frame's action (0 = the whole chunk; docs/results/step2_fetch_goals_carry.md)",
+    )
+    p.add_argument(
+        "--disagreement_rule",
+        default=DISAGREEMENT_RULE,
+        choices=("heldout", "top_share"),
+        help="--continual.miner.disagreement_threshold of every run: heldout (mu + 2 sigma, the paper's diffusion "
+        "rule) or top_share (the top 10 % of the overlap set, the paper's VLA rule)",
+    )
     p.add_argument("--steps", type=int, help="steps per task (default: the scale's)")
     p.add_argument("--episodes", type=int, help="expert demos per task")
     p.add_argument("--eval_episodes", type=int, help="evaluation episodes per matrix entry (>= 100 advised)")
@@ -313,6 +358,10 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--seeds must be >= 1 and --reference_seeds >= 0")
     if args.eval_episodes is not None and args.eval_episodes < 1:
         p.error("--eval_episodes must be >= 1")
+    if args.disagreement_steps < 0:
+        p.error("--disagreement_steps must be >= 0 (0 = the whole chunk)")
+    if args.disagreement_steps and "disagreement_steps" not in miner_fields():
+        p.error("--disagreement_steps: the installed lerobot_anchors has no --continual.miner.disagreement_steps")
     return args
 
 
@@ -326,6 +375,8 @@ def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag) -> dict[tuple
         f"--env.type={SUITE_ENV.get(args.suite, args.suite)}",
         f"--env.task={','.join(tasks)}",
         *([f"--env.conditioning={args.conditioning}"] if args.conditioning != "onehot" else []),
+        *([f"--continual.miner.disagreement_steps={args.disagreement_steps}"] if args.disagreement_steps else []),
+        f"--continual.miner.disagreement_threshold={args.disagreement_rule}",
         f"--continual.steps_per_task={scale['steps']}",
         f"--batch_size={scale['batch_size']}",
         "--continual.replay_share=0.5",
@@ -374,6 +425,18 @@ def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag) -> dict[tuple
     return jobs
 
 
+def run_tag(args, scale: dict) -> str:
+    """The runs' folder under ``--runs/<suite>``: one per setting that changes what a run trains."""
+    tag = f"s{scale['steps']}_b{scale['batch_size']}_e{scale['episodes']}_ev{scale['eval_episodes']}"
+    if args.scale != "cpu" or args.conditioning != "onehot":
+        tag += f"_{args.scale}_{args.conditioning}"
+    if args.disagreement_steps:  # step 2 over a window of the chunk: other mining, other runs
+        tag += f"_ds{args.disagreement_steps}"
+    if args.disagreement_rule != "heldout":
+        tag += f"_{args.disagreement_rule}"
+    return tag
+
+
 def data_dir_name(scale: dict, conditioning: str) -> str:
     return f"data_{scale['episodes']}ep" + ("" if conditioning == "onehot" else f"_{conditioning}")
 
@@ -394,9 +457,7 @@ def main(argv=None) -> int:
         args.suite, tasks, scale["episodes"], data_root, args.conditioning, generate=not args.summarize_only
     )
     desc_of = dict(zip(tasks, descriptions))
-    tag = f"s{scale['steps']}_b{scale['batch_size']}_e{scale['episodes']}_ev{scale['eval_episodes']}"
-    if args.scale != "cpu" or args.conditioning != "onehot":
-        tag += f"_{args.scale}_{args.conditioning}"
+    tag = run_tag(args, scale)
     jobs = build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag)
     log_dir = runs_root / tag / "logs"
     argv_list = list(argv if argv is not None else sys.argv[1:])
@@ -631,6 +692,8 @@ def write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, wall) -> 
             "seeds": [SEED0 + s for s in range(args.seeds)],
             "reference_seeds": [REF_SEED0 + s for s in range(args.reference_seeds)],
             "pair_method": args.pair_method,
+            "disagreement_steps": args.disagreement_steps,
+            "disagreement_rule": args.disagreement_rule,
         },
         "policy_flags": scale["policy"],
         "notes": notes,
@@ -892,7 +955,9 @@ def format_markdown(summary: dict) -> str:
         f"Machine: {summary['machine']}; one torch thread per run.  ",
         f"Settings: {st['steps']} steps/task, {st['episodes']} demos/task, batch {st['batch_size']}, "
         f"**{st['eval_episodes']} evaluation episodes per matrix entry**, {len(st['orders'])} task orders, "
-        f"seeds {st['seeds']}; reference RandER seeds {st['reference_seeds']}; policy flags "
+        f"seeds {st['seeds']}; reference RandER seeds {st['reference_seeds']}; step 2 over "
+        + ("the whole action chunk" if not st.get("disagreement_steps") else f"{st['disagreement_steps']} chunk steps")
+        + f" with the {st.get('disagreement_rule', 'heldout')} rule; policy flags "
         f"`{' '.join(summary['policy_flags'])}`.  ",
         "FWT reached by sequential fine-tuning: "
         + (f"{fwt['mean']:.3f} (n={fwt['n']} runs)" if fwt and fwt["mean"] is not None else "not measured here")

@@ -15,7 +15,9 @@ stands before the task) and a DataLoader of mixed current/replay batches of LeRo
     python examples/own_loop.py --dataset=local/tiny@data/tiny --steps_per_task=200 --output_dir=outputs/own
 
 For the same dataset, seed, buffer flags and policy weights at the boundary, the manifests and batches are
-those ``lerobot-train --continual.*`` builds (``tests/test_own_data.py`` runs this script against it).
+those ``lerobot-train --continual.*`` builds (``tests/test_own_data.py`` runs this script against it, on a
+low-dim and on a camera video dataset). Camera videos (what ``lerobot-record`` writes) are decoded once into
+the CLI's in-memory video cache, in ``--num_workers`` processes.
 Outputs under ``--output_dir``: ``continual/tasks/<NN>_<slug>/`` (buffer manifest, mining report, and this
 script's ``own_loop.json``: the first batches' frame indices, replay counts, losses, held-out losses) and
 ``checkpoints/task_<NN>_<slug>/pretrained_model`` (``lerobot-eval --policy.path=`` loads it).
@@ -54,6 +56,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--batch_size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--num_workers", type=int, default=0, help="processes decoding camera videos (as --num_workers)")
     p.add_argument("--record_batches", type=int, default=3, help="first batches whose frame indices are saved")
     p.add_argument("--output_dir", required=True)
     return p.parse_args(argv)
@@ -67,9 +70,12 @@ def small_diffusion_policy(dataset_entry: str):
 
     repo_id, _, root = dataset_entry.partition("@")
     meta = LeRobotDatasetMetadata(repo_id, root=root or None)
+    # Cameras: a ResNet18 trained from scratch (no download), group norm, no crop (small frames).
+    camera = dict(crop_shape=None, pretrained_backbone_weights=None, use_group_norm=True, spatial_softmax_num_keypoints=8)
     cfg = DiffusionConfig(
         device="cpu", push_to_hub=False, horizon=8, n_action_steps=4, drop_n_last_frames=3,
         down_dims=(16, 32), diffusion_step_embed_dim=16, num_inference_steps=4, noise_scheduler_type="DDIM",
+        **(camera if meta.camera_keys else {}),
     )
     return make_policy(cfg, ds_meta=meta)
 
@@ -94,6 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         heldout_episodes=args.heldout_episodes,
         miner={"k": args.miner_k},
         output_dir=out,
+        num_workers=args.num_workers,  # camera videos are decoded once into the CLI's video cache
     )
     policy = replay.policy
     logger.info("tasks in order: %s", replay.order)

@@ -16,4 +16,4 @@ export OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MUJOCO_GL="${MUJOCO_GL:-egl}" HF_HUB_
 export PATH="$PWD/$VENV/bin:$PATH"
 echo "[test] LeRobot $LEROBOT_VERSION ($VENV)"
 "$VENV/bin/ruff" check src tests benchmarks examples scripts
-exec "$VENV/bin/python" -m pytest -q "${REST_ARGS[@]}"
+exec "$VENV/bin/python" -m pytest -q --durations=30 "${REST_ARGS[@]}"

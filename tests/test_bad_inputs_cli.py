@@ -379,6 +379,26 @@ TRAIN_CASES = {
         2,
         ["local/bad_nan", "'observation.state' holds NaN at episode 2, frame 7"],
     ),
+    "nan_budget": (
+        lambda W, D: _train(W, D, "--continual.buffer.budget=nan"),
+        2,
+        ["--continual.buffer.budget", "not a number"],
+    ),
+    "source_missing": (
+        lambda W, D: _train(W, D, f"--continual.buffer.source={W / 'no_such_export'}"),
+        2,
+        ["--continual.buffer.source", "no_such_export"],
+    ),
+    "source_not_an_export": (
+        lambda W, D: _train(W, D, f"--continual.buffer.source={W / 'existing'}"),
+        2,
+        ["--continual.buffer.source", "existing"],
+    ),
+    "env_lacks_a_task": (
+        lambda W, D: _train(W, D, "--continual.eval.enable=true", "--env.type=fetch_goals"),
+        2,
+        [TINY_TASKS[0]],
+    ),
     "mining_memory_limit": (
         lambda W, D: _train(W, D, "--continual.sampler=anchor", "--continual.miner.memory_limit_gb=1e-6"),
         2,

@@ -314,6 +314,98 @@ def test_pixel_observations_are_task_agnostic_and_features_match():
     assert from_env == from_ds and from_env["observation.image"][1] == (3, 32, 32)
 
 
+def test_headless_machine_gets_an_offscreen_gl_backend(monkeypatch, caplog):
+    """No display and no MUJOCO_GL: egl when libEGL exists, else osmesa (with a warning); a user's choice,
+    a display, or an already imported MuJoCo are left alone."""
+    import ctypes.util
+    import sys
+
+    from lerobot_anchors.envs.metaworld_sim import choose_headless_gl
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delitem(sys.modules, "mujoco", raising=False)
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert choose_headless_gl() is None and os.environ["MUJOCO_GL"] == "osmesa"  # the user's choice
+    monkeypatch.delenv("MUJOCO_GL")
+    libraries = {"EGL": "libEGL.so.1", "OSMesa": "libOSMesa.so.8"}
+    monkeypatch.setattr(ctypes.util, "find_library", lambda name: libraries.get(name))
+    assert choose_headless_gl() == "egl" and os.environ["MUJOCO_GL"] == "egl"
+    monkeypatch.delenv("MUJOCO_GL")
+    del libraries["EGL"]
+    with caplog.at_level("WARNING"):
+        assert choose_headless_gl() == "osmesa" and os.environ["MUJOCO_GL"] == "osmesa"
+    assert "MUJOCO_GL=osmesa" in caplog.text
+    monkeypatch.delenv("MUJOCO_GL")
+    monkeypatch.setenv("DISPLAY", ":0")
+    assert choose_headless_gl() is None and "MUJOCO_GL" not in os.environ  # GLFW has a display
+
+
+def test_camera_mode_writes_lerobot_video_that_a_continual_replay_trains_on(tmp_path, capsys):
+    """``lerobot-anchors-generate --video=true`` in camera mode: the MuJoCo frames go through LeRobot's writer
+    and encoder as MP4 (like ``lerobot-record``), read back with ``LeRobotDataset``, and a continual replay
+    (the CLI's data path: the video decoded once into the cache) trains a camera diffusion policy on it."""
+    import json
+
+    import torch
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies import make_policy
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+    from lerobot_anchors.api import ContinualReplay
+    from lerobot_anchors.cli.generate import main as generate_main
+    from lerobot_anchors.data.generate import load_report
+
+    torch.set_num_threads(1)
+    root, repo = tmp_path / "mw_video", "local/mw_video"
+    options = {"obs_type": "pixels_agent_pos", "render_size": 32}
+    try:
+        code = generate_main([
+            "--suite=metaworld_pairs", f"--tasks=[{PAIR}]", "--episodes_per_task=1", f"--repo_id={repo}",
+            f"--root={root}", f"--suite_options={json.dumps(options)}", "--video=true", "--progress=false",
+        ])  # fmt: skip
+    finally:
+        err = capsys.readouterr().err
+    if code != 0 and "MuJoCo could not render" in err:
+        pytest.skip(f"no OpenGL backend on this machine: {err[-300:]}")
+    assert code == 0, err[-3000:]
+    report = load_report(root)
+    assert report["video"] is True and [t["successes"] for t in report["tasks"]] == [1, 1]
+
+    ds = LeRobotDataset(repo, root=root, video_backend="pyav")
+    cam = "observation.image"
+    assert ds.meta.video_keys == [cam] and ds.meta.features[cam]["shape"] == (32, 32, 3)
+    assert (root / "videos" / cam).is_dir() and cam not in ds.hf_dataset.column_names  # MP4, not parquet
+    assert set(ds.meta.tasks.index) == {"open the drawer", "close the drawer"} and ds.num_episodes == 2
+    # frame 0 is the env's first observation for the episode's seed (up to the lossy codec)
+    suite = mp.MetaWorldPairsSuite(PAIR, **options)
+    obs, _ = suite.make_env(PAIR.split(",")[0]).reset(seed=report["tasks"][0]["seeds"][0])
+    decoded = (ds[0][cam] * 255).permute(1, 2, 0).numpy()
+    assert decoded.shape == obs["pixels"].shape and np.abs(decoded - obs["pixels"]).mean() < 12
+
+    cfg = DiffusionConfig(
+        device="cpu", n_obs_steps=2, horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(16, 32),
+        diffusion_step_embed_dim=16, num_inference_steps=3, noise_scheduler_type="DDIM", crop_shape=None,
+        pretrained_backbone_weights=None, use_group_norm=True, spatial_softmax_num_keypoints=8,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    policy = make_policy(cfg, ds_meta=ds.meta)
+    with ContinualReplay(
+        policy, [f"{repo}@{root}"], sampler="random", budget=0.5, heldout_episodes=0, use_imagenet_stats=False
+    ) as replay:
+        assert replay.data.nbytes >= ds.meta.total_frames * 3 * 32 * 32  # the decoded video cache, in memory
+        replay.build_buffer(0)
+        manifest = replay.build_buffer(1)
+        optimizer = torch.optim.Adam(policy.parameters(), lr=1e-3)
+        for batch in replay.dataloader(1, batch_size=4, num_batches=2):
+            assert batch[cam].shape == (4, 2, 3, 32, 32)
+            assert set(batch["index"][2:].tolist()) <= set(manifest.indices.tolist())  # replayed open-drawer frames
+            loss, _ = policy.forward(replay.preprocess(batch))
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            assert torch.isfinite(loss)
+
+
 def make_expert_policy(by_task: dict[str, gym.vector.VectorEnv]):
     """The shipped experts as a LeRobot ``PreTrainedPolicy`` for ``eval_policy_all`` (a scripted oracle).
 

@@ -6,7 +6,8 @@
   the held-out loss matrix and metrics, per-task checkpoints, and the buffer exported for sharing.
 * ``test_own_loop_example_matches_the_cli`` runs ``examples/own_loop.py`` (a plain torch loop over
   :mod:`lerobot_anchors.api`) from the CLI's task-0 checkpoint and checks that it builds the CLI's buffer
-  manifest and replays the CLI's frames, over LeRobot's own dataset items.
+  manifest and replays the CLI's frames, over LeRobot's own dataset items; its camera version does the
+  same on the video dataset of the worked example (the API's video cache, stats and image transforms).
 """
 
 from __future__ import annotations
@@ -29,10 +30,10 @@ pytestmark = pytest.mark.slow  # real datasets, policies and CLI subprocesses
 BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
 
-# The generator's camera mode. Today it writes the camera as parquet images; once the suites can write
-# LeRobot video (issue 15), switch the dataset to video here (e.g. add the suite's video option).
+# The generator's camera mode: the camera as MP4 video through LeRobot's writer (what lerobot-record writes).
 CAMERA_SUITE_OPTIONS = {"obs_type": "pixels_agent_pos", "image_size": 64}
 CAMERA_TASKS = ["push_left", "push_right"]
+CAMERA_REPO = "local/my_robot"
 
 # A diffusion policy with a camera, small enough for a CPU test: ResNet18 without pretrained weights
 # (offline), group norm, 56 px crops of the 64 px camera (the layer4 map stays 2x2), 8 keypoints.
@@ -43,6 +44,7 @@ TINY_CAMERA_POLICY = [
     "--policy.use_group_norm=true",
     "--policy.spatial_softmax_num_keypoints=8",
 ]
+CAMERA_RUN = {"seed": 3, "budget": 0.3, "k": 3, "steps_per_task": 2, "batch_size": 4}
 
 
 def _run(*cmd: str, timeout: float = 600) -> subprocess.CompletedProcess:
@@ -53,45 +55,61 @@ def _read(path: Path):
     return json.loads(path.read_text())
 
 
-def test_own_data_workflow_on_a_camera_dataset_without_env(tmp_path, capsys):
-    from lerobot_anchors.cli.buffer import main as buffer_main
+@pytest.fixture(scope="module")
+def camera_run(tmp_path_factory):
+    """The docs' worked example at tiny sizes: a generated camera (video) dataset and a two-task ``anchor``
+    run on it with no ``--env.*`` and evaluation off. Returns (dataset root, tasks, run dir, CLI result)."""
     from lerobot_anchors.cli.generate import main as generate_main
-    from lerobot_anchors.cli.tasks import main as tasks_main
 
-    data = tmp_path / "my_robot_data"
+    base = tmp_path_factory.mktemp("own_data")
+    data = base / "my_robot_data"
     assert generate_main([
         "--suite=fetch_goals", f"--tasks=[{','.join(CAMERA_TASKS)}]", "--episodes_per_task=3",
-        "--repo_id=local/my_robot", f"--root={data}", f"--suite_options={json.dumps(CAMERA_SUITE_OPTIONS)}",
-        "--hold_steps=2", "--progress=false",
+        f"--repo_id={CAMERA_REPO}", f"--root={data}", f"--suite_options={json.dumps(CAMERA_SUITE_OPTIONS)}",
+        "--video=true", "--hold_steps=2", "--progress=false",
     ]) == 0
-    capsys.readouterr()
+    from lerobot.datasets import LeRobotDatasetMetadata
 
-    # 1. list the tasks (docs: "Which tasks are in my dataset?")
-    assert tasks_main(["--dataset.repo_id=local/my_robot", f"--dataset.root={data}", "--json=true"]) == 0
-    listing = json.loads(capsys.readouterr().out)
-    assert listing["datasets"][0]["cameras"] == ["observation.image"]
-    tasks = [t["task"] for t in listing["tasks"]]
-    assert len(tasks) == 2 and all(t["episodes"] == 3 and t["train_episodes"] == 2 for t in listing["tasks"])
-
-    # 2. a continual run without a simulator: no --env.*, evaluation off, forgetting from held-out losses
-    out = tmp_path / "run"
+    tasks = list(LeRobotDatasetMetadata(CAMERA_REPO, root=data).tasks.index)
+    out = base / "run"
     res = _run(
         str(BIN / "lerobot-train"),
-        "--dataset.repo_id=local/my_robot", f"--dataset.root={data}", "--dataset.use_imagenet_stats=false",
+        f"--dataset.repo_id={CAMERA_REPO}", f"--dataset.root={data}", "--dataset.use_imagenet_stats=false",
         *TINY_CAMERA_POLICY,
         "--continual.sampler=anchor",
         f"--continual.tasks=[{','.join(tasks)}]",
         "--continual.eval.enable=false",
         "--continual.heldout_episodes=1",
-        "--continual.buffer.budget=0.3",
-        "--continual.miner.k=3",
-        "--continual.steps_per_task=2",
-        "--batch_size=4", "--log_freq=0", "--seed=3",
+        f"--continual.buffer.budget={CAMERA_RUN['budget']}",
+        f"--continual.miner.k={CAMERA_RUN['k']}",
+        f"--continual.steps_per_task={CAMERA_RUN['steps_per_task']}",
+        f"--batch_size={CAMERA_RUN['batch_size']}", "--log_freq=0", f"--seed={CAMERA_RUN['seed']}",
         f"--output_dir={out}",
-    )
+    )  # fmt: skip
+    return data, tasks, out, res
+
+
+def test_own_data_workflow_on_a_camera_dataset_without_env(camera_run, tmp_path, capsys):
+    from lerobot.datasets import LeRobotDatasetMetadata
+
+    from lerobot_anchors.cli.buffer import main as buffer_main
+    from lerobot_anchors.cli.tasks import main as tasks_main
+
+    data, tasks, out, res = camera_run
+    assert LeRobotDatasetMetadata(CAMERA_REPO, root=data).video_keys == ["observation.image"]  # real video
+
+    # 1. list the tasks (docs: "Which tasks are in my dataset?")
+    assert tasks_main([f"--dataset.repo_id={CAMERA_REPO}", f"--dataset.root={data}", "--json=true"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    assert listing["datasets"][0]["cameras"] == ["observation.image"]
+    assert [t["task"] for t in listing["tasks"]] == tasks
+    assert len(tasks) == 2 and all(t["episodes"] == 3 and t["train_episodes"] == 2 for t in listing["tasks"])
+
+    # 2. a continual run without a simulator: no --env.*, evaluation off, forgetting from held-out losses
     assert res.returncode == 0, res.stderr[-4000:]
     cdir = out / "continual"
     assert _read(cdir / "config.json").get("env") is None  # no simulator anywhere
+    assert (cdir / "video_cache").exists() is False  # the default cache lives in memory
     loss = _read(cdir / "loss_matrix.json")
     assert loss["tasks"] == tasks
     m = np.array([[np.nan if v is None else v for v in row] for row in loss["matrix"]], dtype=float)
@@ -123,8 +141,6 @@ def test_own_data_workflow_on_a_camera_dataset_without_env(tmp_path, capsys):
     ]) == 0
     summary = json.loads(capsys.readouterr().out)
     assert summary["selected_frames"] == len(manifest)
-    from lerobot.datasets import LeRobotDatasetMetadata
-
     assert "observation.image" in LeRobotDatasetMetadata("local/my_robot_buffer", root=export).camera_keys
 
 
@@ -193,6 +209,96 @@ def test_own_loop_example_matches_the_cli(tmp_path):
         assert batch["task"] == want["task"]
 
 
+def test_own_loop_example_matches_the_cli_on_a_camera_video_dataset(camera_run, tmp_path):
+    """The same equivalence on the camera run: the API reads its data as the CLI does
+    (``build_training_data``: video decoded once into the in-memory cache), so the example mines the CLI's
+    boundary-1 buffer from the task-0 checkpoint (ResNet latents) and replays the CLI's frames; its batches
+    are LeRobot's own video items, pixel for pixel. Also: the CLI's ImageNet camera stats for a new
+    policy, and ``image_transforms`` on training batches only."""
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.transforms import ImageTransformsConfig
+    from lerobot.utils.constants import IMAGENET_STATS
+    from torch.utils.data import default_collate
+
+    from lerobot_anchors.api import ContinualReplay
+    from lerobot_anchors.data.loading import apply_image_transforms
+    from lerobot_anchors.data.windows import ConcatWindowDataset
+
+    data, tasks, cli, res = camera_run
+    assert res.returncode == 0, res.stderr[-4000:]
+    task0 = next((cli / "checkpoints").glob("task_00_*")) / "pretrained_model"
+    own = tmp_path / "own"
+    r = CAMERA_RUN
+    assert _import_example().main([
+        f"--dataset={CAMERA_REPO}@{data}", f"--tasks={'|'.join(tasks)}", f"--policy_path={task0}", "--first_task=1",
+        "--sampler=anchor", f"--miner_k={r['k']}", f"--budget={r['budget']}", f"--seed={r['seed']}",
+        f"--batch_size={r['batch_size']}", f"--steps_per_task={r['steps_per_task']}", f"--output_dir={own}",
+    ]) == 0  # fmt: skip
+    cli_dir = next((cli / "continual" / "tasks").glob("01_*"))
+    theirs = BufferManifest.load(cli_dir / "buffer_manifest.json")
+    assert len(theirs) > 0 and "anchor" in set(theirs.reasons.tolist())
+    assert BufferManifest.load(own / "continual" / "tasks" / cli_dir.name / "buffer_manifest.json").equals(theirs)
+    record = _read(own / "continual" / "tasks" / cli_dir.name / "own_loop.json")
+    counts = _read(cli_dir / "replay_counts.json")
+    assert record["replay_counts"] == {"indices": counts["indices"], "counts": counts["counts"]}
+
+    tcfg = ImageTransformsConfig(enable=True, max_num_transforms=1)
+    with ContinualReplay(
+        str(task0), [f"{CAMERA_REPO}@{data}"], tasks=tasks, sampler="anchor", budget=r["budget"], seed=r["seed"],
+    ) as replay, ContinualReplay(
+        str(task0), [f"{CAMERA_REPO}@{data}"], tasks=tasks, sampler="anchor", budget=r["budget"], seed=r["seed"],
+        image_transforms=tcfg,
+    ) as augmented:  # fmt: skip
+        assert isinstance(replay.data, ConcatWindowDataset) and replay.data.nbytes > 0  # the video cache
+        loader = replay.dataloader(1, batch_size=r["batch_size"], num_batches=r["steps_per_task"], manifest=theirs)
+        batch = next(iter(loader))
+        assert batch["index"].tolist() == record["first_batches"][0]
+        ds = LeRobotDataset(CAMERA_REPO, root=data, video_backend="pyav", delta_timestamps=resolve_delta_timestamps(
+            replay.policy.config, replay.data.datasets[0].meta))  # fmt: skip
+        want = default_collate([ds[i] for i in batch["index"].tolist()])
+        for key, value in want.items():
+            if isinstance(value, torch.Tensor):
+                torch.testing.assert_close(batch[key], value, rtol=0, atol=0, msg=key)
+
+        # streamed (in_memory=False): LeRobot's own items through a DataLoader, the same batch
+        with ContinualReplay(
+            str(task0), [f"{CAMERA_REPO}@{data}"], tasks=tasks, sampler="anchor", budget=r["budget"], seed=r["seed"],
+            in_memory=False,
+        ) as streamed:  # fmt: skip
+            sb = next(iter(streamed.dataloader(1, batch_size=r["batch_size"], num_batches=1, manifest=theirs)))
+        for key, value in sb.items():
+            assert torch.equal(value, batch[key]) if isinstance(value, torch.Tensor) else value == batch[key], key
+
+        # image transforms: applied by the loader to training batches (as the CLI's step loop does) ...
+        torch.manual_seed(0)
+        aug = next(iter(augmented.dataloader(1, batch_size=r["batch_size"], num_batches=1, manifest=theirs)))
+        torch.manual_seed(0)
+        expected = apply_image_transforms(replay.data.get_batch(batch["index"].tolist()), augmented._ctx.image_transforms, ["observation.image"])
+        assert torch.equal(aug["observation.image"], expected["observation.image"])
+        assert not torch.equal(aug["observation.image"], batch["observation.image"])
+        # ... never to mining encodes or held-out losses
+        _assert_same_batch(augmented.batch(batch["index"].tolist()), replay.batch(batch["index"].tolist()))
+
+    # a new policy's preprocessor: ImageNet camera stats by default, as lerobot-train's
+    example = _import_example()
+    fresh = example.small_diffusion_policy(f"{CAMERA_REPO}@{data}")
+    with ContinualReplay(fresh, [f"{CAMERA_REPO}@{data}"], sampler="random", budget=0.3) as new:
+        step = next(s for s in new.preprocessor.steps if hasattr(s, "stats") and s.stats)
+        np.testing.assert_allclose(
+            np.asarray(step.stats["observation.image"]["mean"]).reshape(-1), np.asarray(IMAGENET_STATS["mean"]).reshape(-1)
+        )
+
+
+def _assert_same_batch(a: dict, b: dict) -> None:
+    assert set(a) == set(b)
+    for key, value in a.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, b[key]), key
+        else:
+            assert value == b[key], key
+
+
 def test_api_refuses_bad_input_before_reading_frames(tiny_dataset, tmp_path):
     from lerobot.datasets import LeRobotDataset
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
@@ -210,6 +316,12 @@ def test_api_refuses_bad_input_before_reading_frames(tiny_dataset, tmp_path):
         ContinualReplay(policy, [entry], options={"anchor_share": 2.0})
     with pytest.raises(ContinualConfigError, match="no option"):
         ContinualReplay(policy, [entry], sampler="random", options={"anchor_share": 0.2})
+    with pytest.raises(ContinualConfigError, match="miner has no option"):
+        ContinualReplay(policy, [entry], miner={"kk": 3})
+    with pytest.raises(ContinualConfigError, match="continual.video_cache='disk'"):  # the config's own check
+        ContinualReplay(policy, [entry], video_cache="disk")
+    with pytest.raises(TypeError, match="ImageTransformsConfig"):
+        ContinualReplay(policy, [entry], image_transforms=lambda image: image)
     used = tmp_path / "used" / "continual" / "tasks" / "01_x"
     used.mkdir(parents=True)
     (used / "buffer_manifest.json").write_text("{}")

@@ -10,12 +10,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import TINY_POLICY, TINY_TASKS, make_lowdim_dataset
+from reliability_helpers import (
+    CRASH_RC,
+    SIGTERM_RC,
+    fault_env,
+    fault_schedule,
+    has_traceback,
+    outcome,
+    run_train,
+)
 
 from lerobot_anchors.errors import ContinualConfigError, DataError, NonFiniteError, RunStateError
 from lerobot_anchors.train.state import (
     CKPT_STATE_FILE,
-    CRASH_ENV,
-    SIGNAL_ENV,
     RunState,
     check_resume_config,
     config_differences,
@@ -49,8 +56,16 @@ def args_for(dataset, out: Path, *extra: str) -> list[str]:
 
 
 def test_config_differences_ignore_safe_fields_and_list_the_rest():
-    saved = {"seed": 1, "log_freq": 10, "continual": {"sampler": "anchor", "steps_per_task": 20, "eval": {"batch_size": 4}}}
-    new = {"seed": 1, "log_freq": 99, "continual": {"sampler": "random", "steps_per_task": 5, "eval": {"batch_size": 8}}}
+    saved = {
+        "seed": 1,
+        "log_freq": 10,
+        "continual": {"sampler": "anchor", "steps_per_task": 20, "eval": {"batch_size": 4}},
+    }
+    new = {
+        "seed": 1,
+        "log_freq": 99,
+        "continual": {"sampler": "random", "steps_per_task": 5, "eval": {"batch_size": 8}},
+    }
     diffs = config_differences(saved, new)
     assert [d[0] for d in diffs] == ["continual.sampler", "continual.steps_per_task"]
     assert diffs[0][1:] == ("anchor", "random")
@@ -83,13 +98,21 @@ def test_resume_with_a_changed_result_field_is_refused_and_a_safe_one_allowed(ti
     out = tmp_path / "run"
     _write_run(out, parse(args_for(tiny_dataset, out, "--continual.buffer.budget=0.1")))
     changed = parse(
-        args_for(tiny_dataset, out, "--continual.buffer.budget=0.2", "--continual.steps_per_task=5", "--resume=true")
+        args_for(
+            tiny_dataset,
+            out,
+            "--continual.buffer.budget=0.2",
+            "--continual.steps_per_task=5",
+            "--resume=true",
+        )
     )
     with pytest.raises(ContinualConfigError) as err:
         check_resume_config(out, changed.to_dict())
     msg = str(err.value)
     assert "continual.buffer.budget: 0.1 -> 0.2" in msg and "continual.steps_per_task: 4 -> 5" in msg
-    safe = parse(args_for(tiny_dataset, out, "--continual.buffer.budget=0.1", "--log_freq=3", "--resume=true"))
+    safe = parse(
+        args_for(tiny_dataset, out, "--continual.buffer.budget=0.1", "--log_freq=3", "--resume=true")
+    )
     check_resume_config(out, safe.to_dict())  # logging is safe to change
 
 
@@ -143,6 +166,23 @@ def test_corrupted_state_is_a_one_line_error_naming_the_file(tmp_path):
         RunState.load(path)
 
 
+def test_sigint_and_sigterm_are_a_request_to_stop_at_a_safe_point_and_a_second_one_stops_now():
+    """The first signal only asks (the step loop checkpoints, then exits 130 / 143); the second interrupts."""
+    import os
+    import signal
+
+    from lerobot_anchors.train.state import SafeStop
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        with SafeStop() as stop:
+            assert not stop.requested()
+            os.kill(os.getpid(), sig)
+            assert stop.requested() and stop.signum == sig
+            with pytest.raises(KeyboardInterrupt):
+                os.kill(os.getpid(), sig)
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # handlers restored
+
+
 # ---- finite data and finite training ---------------------------------------------------------------
 
 
@@ -176,6 +216,81 @@ def test_a_non_finite_loss_stops_the_step_with_its_place():
         check_finite_step(t, 1, 3, 7, [1, 2])
 
 
+@pytest.mark.slow
+def test_a_diverging_run_stops_at_the_first_non_finite_step_without_checkpointing_it(
+    tiny_dataset, tmp_path, capsys
+):
+    """End to end: a learning rate of 1e30 makes the loss overflow within a few steps; the run exits 1 naming
+    task, step and batch, and every checkpoint on disk holds finite weights (``save_freq=1``)."""
+    import re
+
+    from safetensors.numpy import load_file
+    from test_bad_inputs_cli import train_main
+
+    out = tmp_path / "run"
+    args = [a for a in args_for(tiny_dataset, out) if not a.startswith("--continual.steps_per_task")]
+    rc = train_main([*args, "--continual.steps_per_task=8", "--continual.save_freq=1", "--policy.optimizer_lr=1e30",
+                     "--batch_size=4", "--log_freq=0"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 1 and "Traceback" not in err, err[-3000:]
+    found = re.search(r"task 0, step (\d+) \(batch \d+\): loss .* is not finite", err)
+    assert found, err[-3000:]
+    bad = int(found.group(1))
+    ckpts = sorted(p for p in (out / "checkpoints").iterdir() if p.name.isdigit())
+    assert [int(p.name) for p in ckpts] == list(range(1, bad))
+    for ckpt in ckpts:
+        weights = load_file(str(ckpt / "pretrained_model" / "model.safetensors"))
+        assert all(np.isfinite(w).all() for w in weights.values()), ckpt.name
+
+
+# ---- flags without effect: the warnings (the errors are TRAIN_CASES of tests/test_bad_inputs_cli.py) ---
+
+
+def _flag_config(sampler: str, miner_k: int | None = None, eval_enable: bool = True, **fields):
+    """A ``ContinualConfig`` built directly (a draccus parse costs seconds here)."""
+    import dataclasses
+
+    from lerobot_anchors.config import BufferConfig, ContinualConfig, ContinualEvalConfig, MinerConfig
+
+    miner = MinerConfig() if miner_k is None else dataclasses.replace(MinerConfig(), k=miner_k)
+    buffer = BufferConfig(**{k[7:]: fields.pop(k) for k in list(fields) if k.startswith("buffer_")})
+    evalc = ContinualEvalConfig(
+        enable=eval_enable, **{k[5:]: fields.pop(k) for k in list(fields) if k.startswith("eval_")}
+    )
+    return ContinualConfig(sampler=sampler, miner=miner, buffer=buffer, eval=evalc, **fields)
+
+
+def test_flags_a_sampler_never_reads_are_warned_about_by_name(caplog):
+    from lerobot_anchors.train.preflight import check_flags_apply, flags_without_effect
+
+    assert flags_without_effect(_flag_config("anchor", miner_k=3, buffer_budget=0.1)) == []
+    assert flags_without_effect(_flag_config("random", miner_k=3)) == ["--continual.miner.k=3"]
+    cc = _flag_config("none", miner_k=3, buffer_budget=0.2, replay_share=0.3)
+    assert flags_without_effect(cc) == [
+        "--continual.buffer.budget=0.2",
+        "--continual.replay_share=0.3",
+        "--continual.miner.k=3",
+    ]
+    off = _flag_config("random", eval_enable=False, eval_n_episodes=50)
+    assert flags_without_effect(off) == ["--continual.eval.n_episodes=50"]
+    with caplog.at_level("WARNING"):
+        check_flags_apply(cc)
+    assert "--continual.replay_share=0.3 has no effect with --continual.sampler=none" in caplog.text
+
+
+def test_the_per_task_success_line_keeps_tasks_with_a_long_common_prefix_apart():
+    """Three carry tasks share their first 25+ characters; the log line printed them as one."""
+    from lerobot_anchors.train.results import _task_label
+
+    tasks = [
+        "pick up the block and hold it high on the left",
+        "pick up the block and hold it high on the right",
+        "pick up the block and hold it low in the center",
+    ]
+    labels = {_task_label(t, tasks): 0.5 for t in tasks}
+    assert len(labels) == 3 and all(label.startswith(f"{i}:") for i, label in enumerate(labels))
+
+
 # ---- everything checked before training: the run-level cases (budget per boundary, flags without
 # effect, held-out episodes, order_seed, mining memory, NaN data) run through the real CLI in
 # tests/test_bad_inputs_cli.py::TRAIN_CASES, under the harness that fails a run whose first step begins.
@@ -186,11 +301,11 @@ def test_a_non_finite_loss_stops_the_step_with_its_place():
 # One uninterrupted run (module fixture) and one faulted run killed at each point in turn, every kill
 # resumed by the next command, so each point costs one short process. Tiny sizes: 2 fetch_goals tasks x 4
 # steps, 1 eval episode per task. The tiny policy succeeds 0 of 1 episode here, so the success matrices
-# compare zeros; non-zero success needs hundreds of steps per task (docs/reliability.md, measured there).
+# compare zeros; benchmarks/fault_matrix.py runs the same schedule (tests/reliability_helpers.py) long
+# enough to succeed (docs/results/reliability_faults.md).
 
 FAULT_TASKS = ["push the block to the left", "push the block to the right"]
 FAULT_SHORT = "push_left,push_right,push_far"  # the dataset's whole vocabulary: the one-hot width
-CRASH_RC = 17  # maybe_crash's os._exit code: nothing of the run's own cleanup ran
 
 
 def fault_args(dataset, out: Path, *extra: str) -> list[str]:
@@ -217,75 +332,13 @@ def fault_args(dataset, out: Path, *extra: str) -> list[str]:
     ]
 
 
-# ``lerobot-continual-train`` with huggingface_hub routed to the loopback hub of tests/test_push.py.
-def _train_driver() -> str:
-    from test_push import DRIVER
-
-    head, sep, _ = DRIVER.partition("from lerobot_anchors.cli.buffer import main")
-    port = 'PORT = int(os.environ["FAKE_HUB_PORT"])'
-    assert sep and port in head, "tests/test_push.py's DRIVER changed: update _train_driver"
-    # Without a hub (the uninterrupted run) the routing points at the closed discard port.
-    head = head.replace(port, 'PORT = int(os.environ.get("FAKE_HUB_PORT", "9"))')
-    return head + "from lerobot_anchors.cli.train import main\n\nmain()\n"
-
-
-def _fault_env(tmp: Path, hub=None, **points: str) -> dict[str, str]:
-    import os
-
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_MODE": "disabled",
-           "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}  # fmt: skip
-    env.pop(CRASH_ENV, None)
-    env.pop(SIGNAL_ENV, None)
-    if hub is not None:  # the push tests of test_push.py: loopback only, every proxy a closed port
-        dead = "http://127.0.0.1:9"
-        env.pop("HF_HUB_OFFLINE")
-        env.update(
-            HF_ENDPOINT=hub.url, HF_TOKEN="hf_fake_token_for_tests", HF_HUB_DISABLE_TELEMETRY="1",
-            HF_HUB_DISABLE_XET="1", HF_HOME=str(tmp / "hf_home"), FAKE_HUB_PORT=str(hub.port),
-            HTTPS_PROXY=dead, HTTP_PROXY=dead, ALL_PROXY=dead, NO_PROXY="127.0.0.1,localhost",
-        )  # fmt: skip
-    if "crash" in points:
-        env[CRASH_ENV] = points["crash"]
-    if "signal" in points:
-        env[SIGNAL_ENV] = points["signal"]
-    return env
-
-
-def _train(tmp: Path, args: list[str], env: dict[str, str]):
-    import subprocess
-    import sys
-
-    driver = tmp / "train_driver.py"
-    if not driver.exists():
-        driver.write_text(_train_driver())
-    return subprocess.run([sys.executable, str(driver), *args], env=env, capture_output=True, text=True, timeout=900)
-
-
-def _outcome(out: Path) -> dict:
-    """What must not depend on faults: success and loss matrices, every boundary's manifest, final weights."""
-    import hashlib
-
-    from lerobot_anchors.samplers import BufferManifest
-
-    cdir = out / "continual"
-    tasks = sorted((cdir / "tasks").iterdir())
-    weights = out / "checkpoints" / "last" / "pretrained_model" / "model.safetensors"
-    return {
-        "success": json.loads((cdir / "success_matrix.json").read_text())["matrix"],
-        "loss": np.array(json.loads((cdir / "loss_matrix.json").read_text())["matrix"], dtype=float),
-        "manifests": [BufferManifest.load(d / "buffer_manifest.json") for d in tasks],
-        "weights": hashlib.sha256(weights.read_bytes()).hexdigest(),
-        "metrics_complete": json.loads((cdir / "metrics.json").read_text())["complete"],
-    }
-
-
 @pytest.fixture(scope="module")
 def uninterrupted(fetch_dataset, tmp_path_factory) -> dict:
     """The reference: the same run, never interrupted, no push (pushing is resume-safe: no effect on results)."""
     tmp = tmp_path_factory.mktemp("uninterrupted")
-    res = _train(tmp, fault_args(fetch_dataset, tmp / "run"), _fault_env(tmp))
+    res = run_train(tmp, fault_args(fetch_dataset, tmp / "run"), fault_env(tmp))
     assert res.returncode == 0, res.stderr[-4000:]
-    return _outcome(tmp / "run")
+    return outcome(tmp / "run")
 
 
 @pytest.mark.slow
@@ -293,41 +346,58 @@ def test_kill_at_every_point_then_resume_equals_the_uninterrupted_run(fetch_data
     """Killed (SIGKILL-like ``os._exit``) before the first checkpoint, mid-task between ``save_freq``
     checkpoints, after mining a boundary, between a buffer's export and its upload, with the hub down,
     by a real SIGTERM mid-task and during an evaluation; each command resumes the previous one."""
-    from test_push import FakeHub
+    import shutil
+
+    from test_push import FakeHub, _machine_markers
 
     from lerobot_anchors.train.buffers import PUSHED_FILE
 
     out = tmp_path / "run"
     args = fault_args(
-        fetch_dataset, out, "--continual.buffer.push_to_hub=true", "--continual.buffer.push_repo_prefix=me/faults"
+        fetch_dataset,
+        out,
+        "--continual.buffer.push_to_hub=true",
+        "--continual.buffer.push_repo_prefix=me/faults",
     )
     resume = [*args, "--resume=true"]
     task1 = out / "continual" / "tasks" / "01_push_the_block_to_the_right"
     ckpts = out / "checkpoints"
+    # The schedule benchmarks/fault_matrix.py runs at length: step:1, step:3, mining:1, push:1, hub down,
+    # SIGTERM at step:5, eval:1, the end.
+    faults = fault_schedule(steps_per_task=4, save_freq=2)
+    assert [f.crash or f.signal for f in faults[:3]] + [faults[5].signal] == [
+        "step:1",
+        "step:3",
+        "mining:1",
+        "step:5",
+    ]
+    assert [f.rc for f in faults] == [CRASH_RC] * 4 + [1, SIGTERM_RC, CRASH_RC, 0]
 
     def check(res, rc: int):
         assert res.returncode == rc, f"exit {res.returncode}, expected {rc}:\n{res.stderr[-4000:]}"
-        assert "Traceback" not in res.stderr, res.stderr[-4000:]
+        assert not has_traceback(res.stderr), res.stderr[-4000:]
 
     with FakeHub() as hub:
         # 1. Before the first checkpoint (save_freq 2, killed after step 1): nothing to resume weights from.
-        check(_train(tmp_path, args, _fault_env(tmp_path, hub, crash="step:1")), CRASH_RC)
+        check(run_train(tmp_path, args, fault_env(tmp_path, hub, crash="step:1")), CRASH_RC)
         assert not ckpts.exists() or not any(p.name.isdigit() for p in ckpts.iterdir())
         # 2. Mid-task: after step 3 of task 0, one step past the save_freq checkpoint 000002.
-        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="step:3")), CRASH_RC)
+        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="step:3")), CRASH_RC)
         assert sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) == ["000002"]
         # 3. Mining boundary 1: mined and built, manifest not yet written.
-        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="mining:1")), CRASH_RC)
+        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="mining:1")), CRASH_RC)
         state = json.loads((out / "continual" / "state.json").read_text())
         assert state["trained"] == [True, False] and state["evaluated"] == [True, False]
         assert not (task1 / "buffer_manifest.json").exists()
         # 4. The buffer push: manifest saved and buffer exported, killed before the upload.
-        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="push:1")), CRASH_RC)
-        assert (task1 / "buffer_manifest.json").exists() and (task1 / "buffer_dataset" / "meta" / "info.json").exists()
+        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="push:1")), CRASH_RC)
+        assert (task1 / "buffer_manifest.json").exists() and (
+            task1 / "buffer_dataset" / "meta" / "info.json"
+        ).exists()
         assert not (task1 / PUSHED_FILE).exists() and not hub.files
         # 5. The hub is down: the resumed run retries the push, fails cleanly (exit 1) and says how to go on.
         hub.fail["commit"] = 500
-        res = _train(tmp_path, resume, _fault_env(tmp_path, hub))
+        res = run_train(tmp_path, resume, fault_env(tmp_path, hub))
         check(res, 1)
         assert "me/faults_task01" in res.stderr and "--resume=true" in res.stderr and "HTTP 500" in res.stderr
         assert "hf_fake_token_for_tests" not in res.stderr + res.stdout
@@ -335,21 +405,32 @@ def test_kill_at_every_point_then_resume_equals_the_uninterrupted_run(fetch_data
         hub.fail.clear()
         # 6. The hub is back: the push is retried and lands; then a real SIGTERM after step 1 of task 1 stops
         #    at a safe point (a step-exact checkpoint 000005, exit 143).
-        res = _train(tmp_path, resume, _fault_env(tmp_path, hub, signal="step:5"))
+        res = run_train(tmp_path, resume, fault_env(tmp_path, hub, signal="step:5"))
         check(res, 143)
         assert "stopped at a safe point (task 1" in res.stderr
         assert (task1 / PUSHED_FILE).exists() and (ckpts / "000005").is_dir()
         assert {"meta/info.json", "meta/anchors_provenance.json", "README.md"} <= set(hub.files)
         commits = len(hub.commits)
+        # What the hub received from the training run names no local path, user name or token.
+        markers = _machine_markers(tmp_path, fetch_dataset[1], out)
+        for rel, data in hub.files.items():
+            text = data.decode("latin-1")
+            assert "hf_fake_token_for_tests" not in text, rel
+            assert not [m for m in markers if m in text], f"{rel} names a local path"
+        # `last` lost and a newer checkpoint killed mid-write (no continual_state.json): the resume falls
+        # back to 000005, never to fresh weights (000007 is a step this run never checkpoints).
+        shutil.copytree(ckpts / "000005", ckpts / "000007", symlinks=True)
+        (ckpts / "000007" / "training_state" / CKPT_STATE_FILE).unlink()
+        (ckpts / "last").unlink()
         # 7. During task 1's evaluation: rollouts done, results not yet written.
-        check(_train(tmp_path, resume, _fault_env(tmp_path, hub, crash="eval:1")), CRASH_RC)
+        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="eval:1")), CRASH_RC)
         assert json.loads((out / "continual" / "state.json").read_text())["evaluated"] == [True, False]
         # 8. Resumed to the end; the pushed buffer is not pushed again.
-        res = _train(tmp_path, resume, _fault_env(tmp_path, hub))
+        res = run_train(tmp_path, resume, fault_env(tmp_path, hub))
         check(res, 0)
         assert len(hub.commits) == commits
 
-    got = _outcome(out)
+    got = outcome(out)
     assert got["metrics_complete"] is True
     assert got["success"] == uninterrupted["success"]
     np.testing.assert_allclose(got["loss"], uninterrupted["loss"], rtol=1e-5)
@@ -358,3 +439,6 @@ def test_kill_at_every_point_then_resume_equals_the_uninterrupted_run(fetch_data
     for a, b in zip(uninterrupted["manifests"], got["manifests"]):
         assert a.equals(b)
     assert got["weights"] == uninterrupted["weights"]
+    common = set(got["checkpoints"]) & set(uninterrupted["checkpoints"])
+    assert common == {"000002", "000004", "000006", "000008"}
+    assert {c: got["checkpoints"][c] for c in common} == {c: uninterrupted["checkpoints"][c] for c in common}

@@ -6,6 +6,7 @@ the cache is compared with LeRobot's own decoding of a real video, frame by fram
 
 from __future__ import annotations
 
+import json
 from types import SimpleNamespace
 
 import numpy as np
@@ -242,3 +243,66 @@ def test_run_context_hook_prefetches_and_augments_training_batches_only(video_ro
         plain = ctx.batch_from_indices(list(indices))
         _assert_same_item(plain, win.get_batch(list(indices)), "unaugmented")
         assert not torch.equal(ctx.batch_from_indices(indices)[CAM], plain[CAM])
+
+
+# ── a camera run killed mid-task resumes to the uninterrupted result ──────────────────────────────────
+
+# A camera diffusion policy for the 32 px frames: ResNet18 from scratch (offline), group norm, no crop.
+CAMERA_POLICY_FLAGS = [
+    "--policy.crop_shape=null",
+    "--policy.pretrained_backbone_weights=null",
+    "--policy.use_group_norm=true",
+    "--policy.spatial_softmax_num_keypoints=8",
+]
+
+
+@pytest.mark.slow
+def test_camera_run_killed_mid_task_1_resumes_to_the_uninterrupted_result(video_root, tmp_path):
+    """A two-task ``anchor`` run on the video dataset, killed (``os._exit``, nothing cleaned up) inside task 1
+    one step after its ``--continual.save_freq`` checkpoint, then resumed: manifests, loss matrix, the
+    weights of every checkpoint and of the end equal an uninterrupted run's. The memory-mapped video cache
+    is rebuilt by the resumed process (decoded again into the same file, bit-identical)."""
+    from conftest import TINY_POLICY, cli_env, run_cli
+    from reliability_helpers import CRASH_RC, outcome
+
+    from lerobot_anchors.train.state import CRASH_ENV
+
+    meta = _open(video_root).meta
+    tasks = list(meta.tasks.index)
+
+    def args(out):
+        return [
+            f"--dataset.repo_id={REPO}", f"--dataset.root={video_root}", "--dataset.use_imagenet_stats=false",
+            "--dataset.video_backend=pyav", *TINY_POLICY, *CAMERA_POLICY_FLAGS,
+            "--continual.sampler=anchor", f"--continual.tasks=[{','.join(tasks)}]", "--continual.eval.enable=false",
+            "--continual.buffer.budget=0.3", "--continual.miner.k=2", "--continual.steps_per_task=4",
+            "--continual.save_freq=2", "--continual.video_cache=memmap",
+            "--batch_size=4", "--log_freq=0", "--seed=5", f"--output_dir={out}",
+        ]  # fmt: skip
+
+    def check(res, rc):
+        assert res.returncode == rc, f"exit {res.returncode}, expected {rc}:\n{res.stderr[-4000:]}"
+
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    check(run_cli("lerobot-continual-train", *args(ref)), 0)
+    # Task 1 is global steps 5..8; its save_freq checkpoint is 000006; the kill comes after step 7.
+    check(run_cli("lerobot-continual-train", *args(run), env=cli_env(**{CRASH_ENV: "step:7"})), CRASH_RC)
+    state = json.loads((run / "continual" / "state.json").read_text())
+    assert state["trained"] == [True, False]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == ["000002", "000004", "000006"]
+    cache = run / "continual" / "video_cache" / "00" / f"{CAM}.npy"
+    killed_mtime = cache.stat().st_mtime_ns
+    check(run_cli("lerobot-continual-train", *args(run), "--resume=true"), 0)
+
+    got, want = outcome(run), outcome(ref)
+    assert got["metrics_complete"] is True
+    assert len(want["manifests"]) == 2 and "anchor" in set(want["manifests"][1].reasons.tolist())
+    for a, b in zip(want["manifests"], got["manifests"]):
+        assert a.equals(b)
+    np.testing.assert_allclose(got["loss"], want["loss"], rtol=1e-6)  # NaN (not trained yet) where both are
+    assert got["checkpoints"] == want["checkpoints"] and set(got["checkpoints"]) >= {"000006", "000008"}
+    assert got["weights"] == want["weights"]
+    # the video cache was decoded again by the resumed process, into the same bytes as the reference's
+    assert cache.stat().st_mtime_ns > killed_mtime
+    ref_cache = ref / "continual" / "video_cache" / "00" / f"{CAM}.npy"
+    assert np.array_equal(np.load(cache, mmap_mode="r"), np.load(ref_cache, mmap_mode="r"))

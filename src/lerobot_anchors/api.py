@@ -9,9 +9,10 @@ module gives you its two ingredients and nothing else:
    current task's frames with replay frames, as LeRobot's own dataset items (delta-timestamp windows,
    ``*_is_pad`` masks; collated like ``lerobot-train``'s loader, not yet preprocessed).
 
-It runs the trainer's own functions (task splits from :mod:`lerobot_anchors.train.sources`, mining from
-:mod:`lerobot_anchors.train.mining`, buffers from :mod:`lerobot_anchors.train.buffers`, the
-:class:`~lerobot_anchors.samplers.ReplayBatchSampler`), so for the same datasets, policy weights, flags and
+It runs the trainer's own functions (task splits from :mod:`lerobot_anchors.train.sources`, the training
+data from :func:`lerobot_anchors.data.loading.build_training_data`: camera videos decoded once into the
+video cache, the same statistics and image transforms; mining from :mod:`lerobot_anchors.train.mining`,
+buffers from :mod:`lerobot_anchors.train.buffers`, the :class:`~lerobot_anchors.samplers.ReplayBatchSampler`), so for the same datasets, policy weights, flags and
 seed it builds the same manifests and the same batches as the CLI (``tests/test_own_data.py`` checks it
 against a ``lerobot-train`` run). Per-task outputs (manifest, mining report, latent PCA) are written in the
 CLI's layout under ``output_dir/continual/tasks/<NN>_<slug>/``, so ``lerobot-anchors-buffer
@@ -58,6 +59,41 @@ __all__ = ["ContinualReplay", "load_policy"]
 DatasetLike = Any  # a LeRobotDataset, or "repo_id" / "repo_id@root"
 
 
+@dataclasses.dataclass(frozen=True)
+class _DatasetSpec:
+    """One ``datasets`` entry: where it lives and its metadata (the object itself when one was passed)."""
+
+    repo_id: str
+    root: Path | None
+    revision: str | None
+    meta: Any
+    dataset: Any = None
+
+
+def _with_fields(defaults: Any, values: Mapping[str, Any] | None, what: str) -> Any:
+    """A copy of the dataclass ``defaults`` with ``values`` set: what draccus does with
+    ``--continual.miner.*`` / ``--continual.<sampler>.*``; the values are checked by the config's own
+    ``validate`` afterwards. Unknown names are refused with the known ones."""
+    if not values:
+        return dataclasses.replace(defaults)
+    known = [f.name for f in dataclasses.fields(defaults)]
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise ContinualConfigError(f"{what} has no option(s) {unknown}; its options are {sorted(known) or 'none'}.")
+    return dataclasses.replace(defaults, **dict(values))
+
+
+def _policy_config_file(path: Path) -> Path:
+    """``path/config.json``, or an error saying what ``path`` must be."""
+    config_file = Path(path) / "config.json"
+    if not config_file.is_file():
+        raise ValueError(
+            f"policy path {path} has no config.json; pass a pretrained_model folder (e.g. "
+            "<run>/checkpoints/task_00_<slug>/pretrained_model) or a PreTrainedPolicy."
+        )
+    return config_file
+
+
 def load_policy(path: str | Path, dataset_meta: Any = None, *, device: str | None = None) -> tuple[Any, Any, Any]:
     """``(policy, preprocessor, postprocessor)`` from a ``pretrained_model`` folder, as ``lerobot-eval`` loads it.
 
@@ -70,11 +106,7 @@ def load_policy(path: str | Path, dataset_meta: Any = None, *, device: str | Non
     from lerobot.policies import make_policy, make_pre_post_processors
 
     path = Path(path)
-    if not (path / "config.json").is_file():
-        raise ValueError(
-            f"policy path {path} has no config.json; pass a pretrained_model folder (e.g. "
-            "<run>/checkpoints/task_00_<slug>/pretrained_model) or a PreTrainedPolicy."
-        )
+    _policy_config_file(path)
     cfg = PreTrainedConfig.from_pretrained(path)
     cfg.pretrained_path = path
     if device is not None:
@@ -115,10 +147,13 @@ class ContinualReplay:
         datasets: the past and new tasks' data: one or several ``LeRobotDataset`` objects (full datasets,
             opened with the policy's delta timestamps, see :meth:`open_dataset`) or ``"repo_id@root"``
             strings. Several datasets are concatenated like ``--dataset.repo_id`` + ``--continual.datasets``.
+            Only their metadata and location are used: the frames are read as the CLI reads them
+            (:func:`lerobot_anchors.data.loading.build_training_data`).
         tasks: task strings in training order (``--continual.tasks``); default every task of the data, in
             order of first appearance (``lerobot-anchors-tasks`` lists them).
         preprocessor: the policy's preprocessor; default: the one saved with ``policy`` (a path), else one
-            made from the datasets' statistics (what ``lerobot-train`` does for a new policy).
+            made from the datasets' statistics (what ``lerobot-train`` does for a new policy, ImageNet
+            camera statistics included when ``use_imagenet_stats``).
         postprocessor: the policy's postprocessor (unnormalises actions), only kept for saving checkpoints
             that ``lerobot-eval`` loads; same default as ``preprocessor``.
         sampler: a registered strategy name (``--continual.sampler``): none, fixed, random, anchor, ...
@@ -130,11 +165,24 @@ class ContinualReplay:
         miner: ``--continual.miner.*`` fields, as a dict or a :class:`~lerobot_anchors.config.MinerConfig`.
         options: the strategy's own options (``--continual.<sampler>.*``), e.g. ``{"anchor_share": 0.2}``.
         output_dir: where per-task manifests and mining reports go (the CLI's ``<output_dir>/continual/``
-            layout); default a temporary folder removed by :meth:`close`.
+            layout, the memory-mapped video cache too); default a temporary folder removed by :meth:`close`.
         resume: read back the manifests an earlier run left in ``output_dir`` instead of refusing them.
-        in_memory: serve windows from memory (``--continual.in_memory``); default: yes unless the data has
-            video features, which are then read through ``LeRobotDataset.__getitem__``.
-        progress: show progress bars while encoding and mining.
+        in_memory: serve windows from memory (``--continual.in_memory``, default): camera videos are
+            decoded once into a uint8 cache (:mod:`lerobot_anchors.data.video_cache`); ``False`` reads
+            every item through ``LeRobotDataset.__getitem__`` (use ``dataloader(num_workers=...)``).
+        in_memory_limit_gb: the in-memory budget (``--continual.in_memory_limit_gb``; 0: 80 % of the
+            available memory), checked before anything is decoded.
+        video_cache: ``"memory"`` or ``"memmap"`` (``--continual.video_cache``: one ``.npy`` file per
+            dataset and camera under ``output_dir/continual/video_cache``).
+        num_workers: processes decoding the video cache, and the default DataLoader workers of the
+            streamed path (``--num_workers``).
+        image_transforms: a LeRobot ``ImageTransformsConfig`` (``--dataset.image_transforms.*``): applied
+            to the camera frames of the :meth:`dataloader`'s training batches only, as the CLI does.
+        use_imagenet_stats: camera statistics of a new preprocessor are ImageNet's
+            (``--dataset.use_imagenet_stats``, LeRobot's default).
+        video_backend: LeRobot's video decoder (``--dataset.video_backend``); default: the first dataset
+            object's, else ``pyav``.
+        progress: show progress bars while decoding, encoding and mining.
     """
 
     def __init__(
@@ -156,31 +204,37 @@ class ContinualReplay:
         options: Mapping[str, Any] | None = None,
         output_dir: str | Path | None = None,
         resume: bool = False,
-        in_memory: bool | None = None,
+        in_memory: bool = True,
+        in_memory_limit_gb: float = 0.0,
+        video_cache: str = "memory",
+        num_workers: int = 0,
+        image_transforms: Any = None,
+        use_imagenet_stats: bool = True,
+        video_backend: str | None = None,
         progress: bool = False,
     ) -> None:
-        from lerobot_anchors.config import BufferConfig, ContinualConfig, MinerConfig
+        from lerobot_anchors.checks import check_choice, check_int
+        from lerobot_anchors.config import BufferConfig, ContinualConfig, ContinualEvalConfig, MinerConfig
+        from lerobot_anchors.train.entry import check_policy_for_strategy
         from lerobot_anchors.train.preflight import check_flags_apply
 
         entries = list(datasets) if isinstance(datasets, (list, tuple)) else [datasets]
-        if isinstance(seed, bool) or int(seed) != seed or seed < 0:
-            raise ValueError(f"seed={seed!r} must be an integer >= 0 (--seed).")
+        check_int("seed", seed, lo=0)
+        check_int("num_workers", num_workers, lo=0)
         if not entries:
             raise ValueError("datasets is empty: pass the LeRobotDataset(s) (or 'repo_id@root') of the tasks.")
+        if image_transforms is not None:
+            from lerobot.transforms import ImageTransformsConfig
+
+            if not isinstance(image_transforms, ImageTransformsConfig):
+                raise TypeError(
+                    f"image_transforms must be a lerobot ImageTransformsConfig (what --dataset.image_transforms.* "
+                    f"fills, e.g. ImageTransformsConfig(enable=True)), got {type(image_transforms).__name__}."
+                )
         self._tmp = None if output_dir is not None else tempfile.TemporaryDirectory(prefix="lerobot-anchors-")
         out = Path(output_dir) if output_dir is not None else Path(self._tmp.name)
 
         # The continual config, validated by the CLI's own rules (before any frame or weight is read).
-        if miner is None:
-            miner_cfg = MinerConfig()
-        elif isinstance(miner, MinerConfig):
-            miner_cfg = dataclasses.replace(miner)
-        else:
-            known = {f.name for f in dataclasses.fields(MinerConfig)}
-            unknown = sorted(set(miner) - known)
-            if unknown:
-                raise ContinualConfigError(f"miner has no field(s) {unknown}; its fields are {sorted(known)}.")
-            miner_cfg = MinerConfig(**dict(miner))
         cc = ContinualConfig(
             sampler=sampler,
             tasks=list(tasks or []),
@@ -188,57 +242,39 @@ class ContinualReplay:
             buffer=BufferConfig(budget=budget, unit=unit),
             replay_share=replay_share,
             heldout_episodes=heldout_episodes,
-            miner=miner_cfg,
+            # a copy of a MinerConfig: resolving its defaults below must not change the caller's
+            miner=dataclasses.replace(miner) if isinstance(miner, MinerConfig) else _with_fields(MinerConfig(), miner, "miner"),
             steps_per_task=1,
+            eval=ContinualEvalConfig(enable=False),  # your loop evaluates; nothing is rolled out here
+            in_memory=bool(in_memory),
+            in_memory_limit_gb=in_memory_limit_gb,
+            video_cache=video_cache,
         )
-        if options:
-            from lerobot_anchors.samplers.registry import get_strategy
+        if options:  # the strategy's options dataclass, as draccus fills --continual.<sampler>.*
+            from lerobot_anchors.samplers.registry import strategies
 
-            try:
-                cls = get_strategy(sampler)
-            except KeyError as e:
-                raise ContinualConfigError(str(e.args[0])) from None
-            allowed = set(cls.option_fields())
-            unknown = sorted(set(options) - allowed)
-            if unknown:
-                raise ContinualConfigError(
-                    f"sampler {sampler!r} has no option(s) {unknown}; its options are {sorted(allowed) or 'none'}."
-                )
-            setattr(cc, sampler, cls.Options(**dict(options)))
+            check_choice("continual.sampler", sampler, strategies())
+            defaults = getattr(cc, sampler, None)
+            if not dataclasses.is_dataclass(defaults):
+                raise ContinualConfigError(f"sampler {sampler!r} has no options; drop options={dict(options)}.")
+            setattr(cc, sampler, _with_fields(defaults, options, f"sampler {sampler!r}"))
 
         # Metadata first: a wrong task fails before any frame or weight is read.
-        metas = [self._meta(e) for e in entries]
+        specs = [self._spec(e) for e in entries]
         if not cc.tasks:  # every task of the data, in order of first appearance (as the CLI resolves them)
-            cc.tasks = list(dict.fromkeys(str(t) for m in metas for t in m.tasks.index))
+            cc.tasks = list(dict.fromkeys(str(t) for s in specs for t in s.meta.tasks.index))
         policy_path = Path(policy) if isinstance(policy, (str, Path)) else None
         if policy_path is not None:  # the type from config.json: validation before any weight is loaded
             import json
 
-            config_file = policy_path / "config.json"
-            if not config_file.is_file():
-                raise ValueError(
-                    f"policy path {policy_path} has no config.json; pass a pretrained_model folder (e.g. "
-                    "<run>/checkpoints/task_00_<slug>/pretrained_model) or a PreTrainedPolicy."
-                )
-            policy_type = json.loads(config_file.read_text()).get("type")
+            policy_type = json.loads(_policy_config_file(policy_path).read_text()).get("type")
         else:
             policy_type = policy.config.type
-        from lerobot_anchors.adapters import DEFAULT_DISAGREEMENT_THRESHOLD
-
-        if cc.miner.disagreement_threshold is None:
-            cc.miner.disagreement_threshold = DEFAULT_DISAGREEMENT_THRESHOLD.get(policy_type, "heldout")
         cc.validate()
+        # The CLI's checks in the CLI's order: the policy's adapter for mining strategies (and the miner's
+        # step-2 rule left to the policy type), then flags that would have no effect.
+        check_policy_for_strategy(SimpleNamespace(continual=cc, policy=SimpleNamespace(type=policy_type)))
         check_flags_apply(cc)
-        strategy = cc.strategy()
-        if strategy.needs_adapter:
-            from lerobot_anchors.adapters import adapter_dependency_error
-
-            problem = adapter_dependency_error(policy_type)
-            if problem:
-                raise ContinualConfigError(
-                    f"sampler={sampler} needs a policy adapter for policy type {policy_type!r}: {problem}. "
-                    "Samplers that work with any policy: none, fixed, random."
-                )
         if not resume:
             existing = sorted(out.glob("continual/tasks/*/buffer_manifest.json"))
             if existing:
@@ -247,31 +283,49 @@ class ContinualReplay:
                     "output_dir, or resume=True to read them back."
                 )
         if policy_path is not None:
-            policy, pre, post = load_policy(policy_path, metas[0])
+            policy, pre, post = load_policy(policy_path, specs[0].meta)
             preprocessor = preprocessor if preprocessor is not None else pre
             postprocessor = postprocessor if postprocessor is not None else post
         self.policy = policy
         policy_cfg = policy.config
+        for spec in specs:
+            if spec.dataset is not None:
+                self._check_dataset(spec.dataset, policy_cfg)
 
-        datasets_ = [self.open_dataset(e, policy_cfg) if isinstance(e, str) else e for e in entries]
-        for ds in datasets_:
-            self._check_dataset(ds, policy_cfg)
-        ctx = self._context(cc, strategy, datasets_, policy_cfg, out, seed, progress)
+        # The stock dataset flags the CLI's data block reads (``--dataset.*``, ``--num_workers``).
+        first = next((s.dataset for s in specs if s.dataset is not None), None)
+        run_cfg = SimpleNamespace(
+            continual=cc,
+            policy=policy_cfg,
+            env=None,  # no simulator: forgetting is measured by held-out losses (heldout_losses)
+            batch_size=cc.miner.batch_size,
+            seed=None,
+            num_workers=int(num_workers),
+            tolerance_s=float(getattr(first, "tolerance_s", None) or 1e-4),
+            dataset=SimpleNamespace(
+                revision=specs[0].revision,
+                video_backend=video_backend or getattr(first, "video_backend", None) or "pyav",
+                use_imagenet_stats=bool(use_imagenet_stats),
+                image_transforms=image_transforms,
+                episodes=None,
+            ),
+        )
+        ctx = self._context(run_cfg, specs, out, seed, progress)
         ctx.policy = policy
+        from lerobot_anchors.data.loading import build_training_data
+
+        td = build_training_data(run_cfg, ctx.sources, ctx.frames, out_dir=out, progress=progress)
+        ctx.lerobot_datasets, ctx.data = td.lerobot_datasets, td.data
+        ctx.image_transforms, ctx.camera_keys, ctx.data_setup_s = td.image_transforms, td.camera_keys, td.setup_s
         if preprocessor is None:
-            preprocessor, made_post = self._default_processors(policy_cfg, ctx.sources)
+            from lerobot.policies import make_pre_post_processors
+
+            preprocessor, made_post = make_pre_post_processors(policy_cfg=policy_cfg, dataset_stats=td.stats)
             postprocessor = postprocessor if postprocessor is not None else made_post
         ctx.preprocessor, ctx.postprocessor = preprocessor, postprocessor
-        if in_memory is None:
-            in_memory = not any(ds.meta.video_keys for ds in datasets_)
-        if in_memory:
-            from lerobot_anchors.data.windows import ConcatWindowDataset
+        from lerobot_anchors.train.context import check_mining_memory
 
-            ctx.data = ConcatWindowDataset(datasets_, progress=progress)
-        else:
-            import torch
-
-            ctx.data = torch.utils.data.ConcatDataset(datasets_)
+        check_mining_memory(ctx)  # --continual.miner.memory_limit_gb, every boundary, as the CLI checks
         self._ctx = ctx
         self.policy_path = policy_path
         self.manifests: dict[int, Any] = {}
@@ -279,21 +333,25 @@ class ContinualReplay:
     # ── construction helpers ──────────────────────────────────────────────────────────────────────
 
     @staticmethod
-    def _meta(entry: DatasetLike) -> Any:
-        """The metadata of a dataset entry (no frame is read)."""
+    def _spec(entry: DatasetLike) -> _DatasetSpec:
+        """Where a dataset entry lives and its metadata (no frame is read)."""
         if not isinstance(entry, str):
-            if not hasattr(entry, "meta"):
+            if not hasattr(entry, "meta") or not hasattr(entry, "repo_id"):
                 raise TypeError(
                     f"datasets entries must be LeRobotDataset objects or 'repo_id@root', got {type(entry).__name__}."
                 )
-            return entry.meta
+            root = getattr(entry, "root", None)
+            return _DatasetSpec(
+                entry.repo_id, Path(root) if root else None, getattr(entry, "revision", None), entry.meta, entry
+            )
         from lerobot.datasets import LeRobotDatasetMetadata
 
         repo_id, _, root = entry.partition("@")
         try:
-            return LeRobotDatasetMetadata(repo_id, root=root or None)
+            meta = LeRobotDatasetMetadata(repo_id, root=root or None)
         except Exception as e:  # noqa: BLE001 - re-raised naming the entry
             raise ContinualConfigError(f"could not read dataset {entry!r}: {type(e).__name__}: {e}") from e
+        return _DatasetSpec(repo_id, Path(root) if root else None, None, meta, None)
 
     @staticmethod
     def open_dataset(entry: str, policy_config: Any, **kwargs: Any) -> Any:
@@ -323,6 +381,12 @@ class ContinualReplay:
                 f"dataset {name!r} was opened with episodes={ds.episodes}; pass the whole dataset: tasks and "
                 "held-out episodes are chosen from its metadata (tasks=..., heldout_episodes=...)."
             )
+        if getattr(ds, "image_transforms", None) is not None:
+            raise ValueError(
+                f"dataset {name!r} was opened with image_transforms; pass image_transforms=<ImageTransformsConfig> "
+                "to ContinualReplay instead: they are applied to training batches only, never to mining encodes "
+                "or held-out losses (as --dataset.image_transforms.* in the CLI)."
+            )
         want = resolve_delta_timestamps(policy_config, ds.meta)
         if (ds.delta_timestamps or None) != (want or None):
             raise ValueError(
@@ -332,9 +396,9 @@ class ContinualReplay:
             )
 
     @staticmethod
-    def _context(
-        cc: Any, strategy: Any, datasets: list[Any], policy_cfg: Any, out: Path, seed: int, progress: bool
-    ) -> Any:
+    def _context(run_cfg: Any, specs: list[_DatasetSpec], out: Path, seed: int, progress: bool) -> Any:
+        """The CLI's :class:`~lerobot_anchors.train.context.RunContext`, minus the data and the policy:
+        sources, task order, task frames, and every boundary's budget checked (``preflight``)."""
         import torch
 
         from lerobot_anchors.data.tasks import GlobalFrames, check_same_features
@@ -342,31 +406,26 @@ class ContinualReplay:
         from lerobot_anchors.train.preflight import preflight
         from lerobot_anchors.train.sources import Source, build_task_frames, resolve_tasks
 
-        metas = [ds.meta for ds in datasets]
-        if len(metas) > 1:
+        cc, policy_cfg = run_cfg.continual, run_cfg.policy
+        if len(specs) > 1:
             try:
-                check_same_features({ds.repo_id: ds.meta for ds in datasets})
+                check_same_features({s.repo_id: s.meta for s in specs})
             except ValueError as e:
                 raise ContinualConfigError(f"datasets: {e}") from None
-        frames = GlobalFrames.from_metas(metas)
+        frames = GlobalFrames.from_metas([s.meta for s in specs])
         sources = [
             Source(
-                ds.repo_id,
-                Path(ds.root) if ds.root else None,
-                getattr(ds, "revision", None),
-                ds.meta,
-                int(frames.frame_offsets[p]),
-                int(frames.episode_offsets[p]),
+                s.repo_id, s.root, s.revision, s.meta, int(frames.frame_offsets[p]), int(frames.episode_offsets[p])
             )
-            for p, ds in enumerate(datasets)
+            for p, s in enumerate(specs)
         ]
-        order, where = resolve_tasks(SimpleNamespace(continual=cc), sources)
+        order, where = resolve_tasks(run_cfg, sources)
         drop_last = getattr(policy_cfg, "drop_n_last_frames", 0) or 0
         task_frames = build_task_frames(order, where, sources, cc.heldout_episodes, drop_last)
         device = torch.device(str(getattr(policy_cfg, "device", None) or "cpu"))
         ctx = RunContext(
-            cfg=SimpleNamespace(continual=cc, policy=policy_cfg, batch_size=cc.miner.batch_size, seed=None),
-            strategy=strategy,
+            cfg=run_cfg,
+            strategy=cc.strategy(),
             order=order,
             sources=sources,
             global_frames=frames,
@@ -377,20 +436,8 @@ class ContinualReplay:
             accelerator=_OneProcess(device),
             show_progress=progress,
         )
-        ctx.lerobot_datasets = list(datasets)
         preflight(ctx)  # every boundary's budget against its past, as the CLI checks before training
         return ctx
-
-    @staticmethod
-    def _default_processors(policy_cfg: Any, sources: list[Any]) -> tuple[Any, Any]:
-        from lerobot.policies import make_pre_post_processors
-
-        stats = sources[0].meta.stats
-        if len(sources) > 1:
-            from lerobot.datasets.compute_stats import aggregate_stats
-
-            stats = aggregate_stats([s.meta.stats for s in sources])
-        return make_pre_post_processors(policy_cfg=policy_cfg, dataset_stats=stats)
 
     # ── what the run is made of ───────────────────────────────────────────────────────────────────
 
@@ -535,41 +582,57 @@ class ContinualReplay:
         num_batches: int,
         manifest: Any = None,
         start_batch: int = 0,
-        num_workers: int = 0,
+        num_workers: int | None = None,
         optimizer: Any = None,
         pin_memory: bool = False,
     ) -> Any:
         """A ``DataLoader`` over LeRobot's dataset items in the mixed batches of :meth:`batch_sampler`.
 
-        Batches are collated LeRobot items (float images in [0, 1], windows, ``*_is_pad``, ``task``
-        strings, global ``index``), not yet preprocessed: pass them through :meth:`preprocess` (the
-        policy's normaliser) as ``lerobot-train`` does. In memory, a batch is one vectorised gather
-        (``num_workers`` is ignored); streamed (video, ``in_memory=False``), ``num_workers`` decode in
-        parallel like stock ``lerobot-train``.
+        Batches are collated LeRobot items (windows, ``*_is_pad``, ``task`` strings, global ``index``;
+        cameras as LeRobot's float images in [0, 1], from the decoded video cache in memory), with the
+        ``image_transforms`` applied as the CLI applies them to training batches, not yet preprocessed:
+        pass them through :meth:`preprocess` (the policy's normaliser) as ``lerobot-train`` does. In memory, a batch is one vectorised gather in this process (``num_workers`` is ignored);
+        streamed (``in_memory=False``), ``num_workers`` (default: the constructor's) decode in parallel like
+        stock ``lerobot-train``. The loader draws nothing from the global torch RNG (its workers are seeded
+        from the run seed and the task, like the CLI's prefetcher), so a seeded loop stays in step with
+        the CLI's.
         """
         import torch
 
+        n = self.task_index(task)
         sampler = self.batch_sampler(
-            task,
+            n,
             batch_size=batch_size,
             num_batches=num_batches,
             manifest=manifest,
             start_batch=start_batch,
             optimizer=optimizer,
         )
-        data = self._ctx.data
-        if hasattr(data, "get_batch"):
-            from lerobot_anchors.data.windows import make_batch_loader
-
-            return make_batch_loader(data, sampler, pin_memory=pin_memory)
-        if isinstance(sampler, _SelectingSampler) and num_workers:
+        ctx = self._ctx
+        collate = _TrainCollate(ctx.image_transforms, ctx.camera_keys)
+        generator = torch.Generator().manual_seed(self.seed * 1000 + n)  # the CLI prefetcher's seed
+        data = ctx.data
+        if hasattr(data, "get_batch"):  # in-memory windows (video cache included)
+            return torch.utils.data.DataLoader(
+                _Gather(data),
+                sampler=sampler,
+                batch_size=None,
+                collate_fn=collate,
+                num_workers=0,
+                pin_memory=pin_memory,
+                generator=generator,
+            )
+        workers = ctx.cfg.num_workers if num_workers is None else int(num_workers)
+        if isinstance(sampler, _SelectingSampler) and workers:
             raise ValueError("per-step replay selection reads batches in step with training: use num_workers=0.")
         return torch.utils.data.DataLoader(
             data,
             batch_sampler=sampler,
-            num_workers=num_workers,
+            num_workers=workers,
+            collate_fn=collate,
             pin_memory=pin_memory,
-            persistent_workers=num_workers > 0,
+            persistent_workers=workers > 0,
+            generator=generator,
         )
 
     def preprocess(self, batch: dict) -> dict:
@@ -643,3 +706,30 @@ class _SelectingSampler:
                 )
             )
             yield [*current.tolist(), *np.asarray(chosen, dtype=np.int64).tolist()]
+
+
+class _Gather:
+    """The in-memory windows as a map-style dataset whose key is a whole batch of global indices."""
+
+    def __init__(self, data: Any) -> None:
+        self.data = data
+
+    def __getitem__(self, indices: Sequence[int]) -> dict:
+        return self.data.get_batch(list(indices))
+
+
+class _TrainCollate:
+    """A training batch as the CLI's step loop has it: LeRobot's ``default_collate`` of the items (the
+    streamed path; in-memory batches arrive gathered), then ``--dataset.image_transforms`` on the cameras
+    (:func:`~lerobot_anchors.data.loading.apply_image_transforms`, sample by sample in LeRobot's order)."""
+
+    def __init__(self, transforms: Any, camera_keys: Sequence[str]) -> None:
+        self.transforms, self.camera_keys = transforms, list(camera_keys)
+
+    def __call__(self, items: Any) -> dict:
+        import torch
+
+        from lerobot_anchors.data.loading import apply_image_transforms
+
+        batch = items if isinstance(items, dict) else torch.utils.data.default_collate(items)
+        return apply_image_transforms(batch, self.transforms, self.camera_keys)

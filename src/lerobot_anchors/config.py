@@ -20,6 +20,7 @@ import dataclasses
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from lerobot_anchors.checks import check_choice, check_int, check_share
 from lerobot_anchors.errors import ContinualConfigError
@@ -54,12 +55,28 @@ class BufferConfig:
     # Load the replay set from an exported anchor buffer (a local LeRobotDataset root or a hub repo
     # id) instead of building it; see ``lerobot_anchors.data.export``.
     source: str | None = None
+    # How --continual.buffer.source is replayed (docs/buffers.md, "Replaying a buffer without its source
+    # data"). ``frames``: the export's own frames (it holds every selected frame and its window context,
+    # videos decoded to images), opened as an extra data source after this run's datasets, so the source
+    # dataset is not needed; they are knowledge from elsewhere and replayed at every task, task 0 included.
+    # ``provenance``: map them back to this run's source datasets (which must be the ones the buffer was
+    # exported from) and replay them once they are past frames. ``auto``: provenance when every source
+    # dataset the export names is one of this run's, with the same content hash and frame count, else frames.
+    source_mode: str = "auto"
     # Push each task's buffer to the hub as it is built (``<push_repo_prefix>_task<N>``).
     push_to_hub: bool = False
     push_repo_prefix: str | None = None
 
+    SOURCE_MODES: ClassVar[tuple[str, ...]] = ("auto", "frames", "provenance")
+
     def validate(self) -> None:
         check_choice("continual.buffer.unit", self.unit, BUDGET_UNITS)
+        check_choice("continual.buffer.source_mode", self.source_mode, self.SOURCE_MODES)
+        if self.source_mode != "auto" and not self.source:
+            raise ContinualConfigError(
+                f"--continual.buffer.source_mode={self.source_mode} has no effect without "
+                "--continual.buffer.source=<export root or repo id>; pass one, or drop the flag."
+            )
         if isinstance(self.budget, bool) or not isinstance(self.budget, int | float) or not math.isfinite(self.budget):
             raise ContinualConfigError(
                 f"--continual.buffer.budget={self.budget!r} is not a number; pass a size >= 0 "
@@ -87,6 +104,13 @@ class MinerConfig:
     # VLA setting). Unset: the policy's default (heldout for diffusion, top_share for pi0/pi05/smolvla).
     disagreement_threshold: str | None = None
     disagreement_top_share: float = 0.1
+    # Step 2 compares the denoised and the label action chunk over this many steps from the current
+    # frame's action (0 = the whole chunk, the paper's ||a_hat - a||). Why: when episodes are short compared
+    # with the chunk (fetch_goals' ~22 frames vs horizon 16), every frame's full chunk reaches into the
+    # goal-dependent part and step 2 passes the whole overlap set; a short window (e.g. 4 of 16 steps)
+    # localises the disagreement values in time (docs/results/step2_fetch_goals_carry.md: there it changed
+    # the top_share selection, not the mu + 2 sigma one). Held-out and new frames use the same window.
+    disagreement_steps: int = 0
     # k of the median-kNN score of step 3.
     k: int = 10
     # Old latents used for step-1 quantiles; above this, a seeded reference subsample is used.
@@ -131,6 +155,12 @@ class MinerConfig:
         if self.max_frames < 0:
             raise ContinualConfigError(
                 f"--continual.miner.max_frames={self.max_frames!r} must be >= 0 (0 = no cap)."
+            )
+        steps = self.disagreement_steps
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ContinualConfigError(
+                f"--continual.miner.disagreement_steps={steps!r} must be a whole number >= 0: the chunk steps "
+                "step 2 compares from the current frame's action (0 = the whole chunk)."
             )
         check_choice("continual.miner.index", self.index, ("auto", "flat", "ivf"))
         check_share("continual.miner.recall_target", self.recall_target)

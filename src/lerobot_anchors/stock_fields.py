@@ -95,16 +95,6 @@ def _steps_allowed(v, d, ctx) -> bool:
     return v == d or bool(getattr(ctx.cfg, "resume", False))
 
 
-def _imagenet_allowed(v, d, ctx) -> bool:
-    # Stock lerobot-train swaps the camera stats for ImageNet's; the continual trainer normalises with the
-    # dataset's own stats. Only a dataset with cameras is affected, and only a known camera list can tell.
-    return (not v) or ctx.camera_keys is None or len(ctx.camera_keys) == 0
-
-
-def _transforms_allowed(v, d, ctx) -> bool:
-    return not getattr(v, "enable", False)
-
-
 def _job_target_allowed(v, d, ctx) -> bool:
     return v in (None, "local")
 

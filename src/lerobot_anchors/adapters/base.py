@@ -39,7 +39,9 @@ class PolicyAdapter(Protocol):
     Implementations must run the latent and the disagreement in eval mode under ``torch.inference_mode()``
     (``loss_per_sample`` keeps the mode and gradients) and leave the policy exactly as they found it (training flags, scheduler state, RNG-free unless a generator is given).
     Optional fast path used by ``encode_frames`` when present:
-    ``encode_and_disagreement(batch, level, generator) -> (latents, disagreement)`` (one observation pass).
+    ``encode_and_disagreement(batch, level, generator, steps=None) -> (latents, disagreement)`` (one
+    observation pass). ``steps`` (keyword) is only passed when the user set
+    ``--continual.miner.disagreement_steps``, so adapters written before it keep working by default.
     """
 
     policy: nn.Module
@@ -77,8 +79,12 @@ class PolicyAdapter(Protocol):
         """(B, H, A) chunk obtained by noising ``batch["action"]`` to ``level`` and denoising to t=0."""
         ...
 
-    def action_disagreement(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor:
-        """(B,) distance between :meth:`denoise_from` and the label chunk (see :func:`chunk_disagreement`)."""
+    def action_disagreement(
+        self, batch: dict, level: float, generator: GeneratorLike = None, *, steps: int | None = None
+    ) -> Tensor:
+        """(B,) distance between :meth:`denoise_from` and the label chunk (see :func:`chunk_disagreement`),
+        over the whole chunk or, with ``steps=k``, over the ``k`` steps from the current frame's action
+        (:meth:`AdapterBase.disagreement_window`)."""
         ...
 
     def loss_per_sample(self, batch: dict, generator: GeneratorLike = None) -> Tensor:
@@ -164,7 +170,9 @@ def scheduler_generator(generator: GeneratorLike) -> torch.Generator | list[torc
     return list(generator)
 
 
-def chunk_disagreement(pred: Tensor, label: Tensor, action_is_pad: Tensor | None = None) -> Tensor:
+def chunk_disagreement(
+    pred: Tensor, label: Tensor, action_is_pad: Tensor | None = None, window: slice | None = None
+) -> Tensor:
     """Per-frame distance between a predicted and a label action chunk, both (B, H, A).
 
     Definition (kept identical across adapters so thresholds are comparable):
@@ -176,11 +184,25 @@ def chunk_disagreement(pred: Tensor, label: Tensor, action_is_pad: Tensor | None
     scale as full-window ones. For unpadded frames it is the paper's L2 times the constant
     ``1/sqrt(H*A)``, which leaves the μ+2σ / top-share selection of Step 2 unchanged. A frame whose
     whole chunk is padded (cannot happen with LeRobot windows, whose current step is always valid) gets 0.
+
+    ``window`` (a slice of chunk steps, e.g. from :meth:`AdapterBase.disagreement_window`) restricts the
+    distance to those steps, with the same normalisation over the valid steps inside it. Why: when an
+    episode is short compared with the chunk, every frame's full chunk reaches into the part of the task
+    that differs between old and new tasks, so step 2 cannot tell the shared part from the conflicting
+    one; comparing only the first steps from the current frame localises the disagreement in time.
     """
     if pred.shape != label.shape or pred.ndim != 3:
         raise ValueError(
             f"pred and label must both be (B, H, A), got {tuple(pred.shape)} and {tuple(label.shape)}"
         )
+    if window is not None:
+        if not isinstance(window, slice):
+            raise TypeError(f"`window` must be a slice of chunk steps or None, got {window!r}")
+        if len(range(pred.shape[1])[window]) == 0:
+            raise ValueError(f"`window`={window} selects no step of a chunk of {pred.shape[1]} steps")
+        pred, label = pred[:, window], label[:, window]
+        if action_is_pad is not None and action_is_pad.ndim == 2:
+            action_is_pad = action_is_pad[:, window]
     sq = (pred.float() - label.float()).pow(2).sum(dim=-1)  # (B, H)
     if action_is_pad is None:
         valid = torch.ones_like(sq, dtype=torch.bool)
@@ -287,23 +309,55 @@ class AdapterBase(ABC):
     @abstractmethod
     def denoise_from(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor: ...
 
-    def action_disagreement(self, batch: dict, level: float, generator: GeneratorLike = None) -> Tensor:
-        """(B,) :func:`chunk_disagreement` between the denoised chunk and ``batch["action"]``."""
+    @property
+    def first_action_step(self) -> int:
+        """Index, in the predicted chunk, of the action taken at the current frame.
+
+        0 for policies whose chunk starts at the current frame (pi0, SmolVLA); diffusion's chunk starts
+        ``n_obs_steps - 1`` frames in the past (LeRobot executes ``chunk[n_obs_steps - 1:][:n_action_steps]``).
+        """
+        return 0
+
+    def disagreement_window(self, steps: int | None) -> slice | None:
+        """Chunk steps the disagreement compares: None / 0 = the whole chunk (the paper's ``||â - a||``),
+        ``k >= 1`` = the ``k`` steps from the current frame's action (:attr:`first_action_step`), clipped to
+        the chunk's end.
+
+        Why from the current frame: the steps before it are already executed (and padded at an episode's
+        start), the near future is the part the new task can share with an old one (the approach to a
+        grasp), the far end of the chunk is where goal-dependent motion differs (e.g. the carry after it).
+        """
+        if steps is None or steps == 0:
+            return None
+        if isinstance(steps, bool) or int(steps) != steps or steps < 0:
+            raise ValueError(
+                f"disagreement steps={steps!r} must be a whole number >= 0 (0 = the whole chunk); set it with "
+                "--continual.miner.disagreement_steps"
+            )
+        start = self.first_action_step
+        return slice(start, min(self.horizon, start + int(steps)))
+
+    def action_disagreement(
+        self, batch: dict, level: float, generator: GeneratorLike = None, *, steps: int | None = None
+    ) -> Tensor:
+        """(B,) :func:`chunk_disagreement` between the denoised chunk and ``batch["action"]`` (over
+        :meth:`disagreement_window` of ``steps``)."""
+        window = self.disagreement_window(steps)
         with torch.inference_mode():
-            return self._disagreement(self.denoise_from(batch, level, generator=generator), batch)
+            return self._disagreement(self.denoise_from(batch, level, generator=generator), batch, window)
 
     def encode_and_disagreement(
-        self, batch: dict, level: float, generator: GeneratorLike = None
+        self, batch: dict, level: float, generator: GeneratorLike = None, *, steps: int | None = None
     ) -> tuple[Tensor, Tensor]:
         """Both outputs at once; adapters override this to encode the observation only once."""
-        return self.encode(batch), self.action_disagreement(batch, level, generator=generator)
+        return self.encode(batch), self.action_disagreement(batch, level, generator=generator, steps=steps)
 
-    def _disagreement(self, pred: Tensor, batch: dict) -> Tensor:
+    def _disagreement(self, pred: Tensor, batch: dict, window: slice | None = None) -> Tensor:
         label = self._label_chunk(batch)
         pad = batch.get(ACTION_PAD_KEY)
         if pad is not None:
             pad = pad.to(pred.device)
-        return chunk_disagreement(pred, label, pad)
+        return chunk_disagreement(pred, label, pad, window)
 
     # ----- helpers for subclasses -----
     def _to_device(self, batch: dict) -> dict:

@@ -165,19 +165,26 @@ class DiffusionAdapter(AdapterBase):
             global_cond = self.model._prepare_global_conditioning(prepared)
             return self._denoise(prepared, global_cond, level, generator)
 
+    @property
+    def first_action_step(self) -> int:
+        """The chunk starts ``n_obs_steps - 1`` frames before the current one (LeRobot's action window)."""
+        return int(self.config.n_obs_steps) - 1
+
     def encode_and_disagreement(
-        self, batch: dict, level: float, generator: GeneratorLike = None
+        self, batch: dict, level: float, generator: GeneratorLike = None, *, steps: int | None = None
     ) -> tuple[Tensor, Tensor]:
-        """``(encode(batch), action_disagreement(batch, level, generator))`` with one observation encoding.
+        """``(encode(batch), action_disagreement(batch, level, generator, steps=steps))`` with one
+        observation encoding.
 
         Why: with cameras the ResNet pass dominates; the miner needs both outputs for the new task's frames.
         """
         level = check_level(level)
+        window = self.disagreement_window(steps)
         with eval_mode(self.policy), torch.inference_mode():
             prepared = self._prepare(batch)
             global_cond = self.model._prepare_global_conditioning(prepared)
             pred = self._denoise(prepared, global_cond, level, generator)
-            return global_cond, self._disagreement(pred, prepared)
+            return global_cond, self._disagreement(pred, prepared, window)
 
     def loss_per_sample(self, batch: dict, generator: GeneratorLike = None) -> Tensor:
         """(B,) the training loss of each frame (DiffusionModel.compute_loss without the batch mean).

@@ -89,6 +89,7 @@ def encode_frames(
     generator_seed: int = 0,
     shard: tuple[int, int] | None = None,
     num_workers: int = 0,
+    disagreement_steps: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Encode ``dataset[i]`` for ``i`` in ``indices`` (and score action disagreement when ``level`` is set).
 
@@ -109,6 +110,10 @@ def encode_frames(
             ``positions`` say where each row goes in the full output, e.g.
             ``full[out["positions"]] = out["latents"]`` after gathering.
         num_workers: DataLoader workers for item loading (0 = in-process).
+        disagreement_steps: compare only this many chunk steps from the current frame's action
+            (``--continual.miner.disagreement_steps``; :meth:`AdapterBase.disagreement_window`); None or 0:
+            the whole chunk. Only passed on to the adapter when set, so adapters without the keyword work
+            as before.
 
     Returns:
         ``{"latents": (n, D) float32, "positions": (n,) int64 into indices, "indices": (n,) int64}`` plus
@@ -120,6 +125,13 @@ def encode_frames(
         level = check_level(level)
     if int(generator_seed) < 0:
         raise ValueError(f"`generator_seed` must be a non-negative int, got {generator_seed}")
+    if disagreement_steps is not None and (
+        isinstance(disagreement_steps, bool) or int(disagreement_steps) != disagreement_steps or disagreement_steps < 0
+    ):
+        raise ValueError(
+            f"`disagreement_steps` must be a whole number >= 0 (0 = the whole chunk), got {disagreement_steps!r}"
+        )
+    step_kw = {"steps": int(disagreement_steps)} if disagreement_steps else {}
     all_indices = _check_indices(indices)
     positions = np.arange(all_indices.size, dtype=np.int64)
     if shard is not None:
@@ -150,9 +162,10 @@ def encode_frames(
                 gens = frame_generators(todo[start : start + n_batch], generator_seed)
                 both = getattr(adapter, "encode_and_disagreement", None)
                 if both is not None:  # one observation encoding for both outputs
-                    lat, d = both(batch, level, generator=gens)
+                    lat, d = both(batch, level, generator=gens, **step_kw)
                 else:
-                    lat, d = adapter.encode(batch), adapter.action_disagreement(batch, level, generator=gens)
+                    lat = adapter.encode(batch)
+                    d = adapter.action_disagreement(batch, level, generator=gens, **step_kw)
                 disagreement[start : start + n_batch] = d.float().cpu().numpy()
             stop = start + lat.shape[0]
             latents[start:stop] = lat.float().cpu().numpy()

@@ -408,17 +408,19 @@ class FlowMatchingAdapter(AdapterBase):
         return self.denoise_padded(batch, level, generator)[..., : self.action_dim]
 
     def encode_and_disagreement(
-        self, batch: dict, level: float, generator: GeneratorLike = None
+        self, batch: dict, level: float, generator: GeneratorLike = None, *, steps: int | None = None
     ) -> tuple[Tensor, Tensor]:
-        """Both outputs from one prefix pass (the vision tower and the prefix KV cache run once)."""
+        """Both outputs from one prefix pass (the vision tower and the prefix KV cache run once); ``steps``
+        as in :meth:`~lerobot_anchors.adapters.base.AdapterBase.disagreement_window`."""
         level = check_level(level)
+        window = self.disagreement_window(steps)
         with eval_mode(self.policy), torch.inference_mode():
             prepared = self._prepare(batch)
             x = self._start(prepared, level, generator)
             captured = self._run_prefix(prepared, x, with_cache=True)
             latent = self._pool(captured, prepared)
             pred = self._integrate(captured["step_kwargs"], x, level)[..., : self.action_dim]
-            return latent, self._disagreement(pred, prepared)
+            return latent, self._disagreement(pred, prepared, window)
 
     # ----- per-frame loss -----
     def _flow_times(self, b: int, generator: GeneratorLike) -> Tensor:

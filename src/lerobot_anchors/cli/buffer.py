@@ -272,7 +272,14 @@ def _validate_export(cfg: BufferCLIConfig) -> None:
             raise CLIError(
                 f"--task={cfg.task!r}: {manifest} does not exist (no buffer was built at this boundary?)."
             )
-    _load_manifest(_manifest_path(cfg), "--manifest" if cfg.manifest else "--task")  # corrupt: named
+    loaded = _load_manifest(_manifest_path(cfg), "--manifest" if cfg.manifest else "--task")  # corrupt: named
+    meta = getattr(loaded, "meta", None) or {}
+    if meta.get("source_mode") == "frames" or str(getattr(loaded, "sampler", "")).startswith("source-frames:"):
+        raise CLIError(
+            f"{_manifest_path(cfg)}: this boundary replayed the exported buffer "
+            f"{meta.get('buffer_source', loaded.sampler.split(':', 1)[-1])!r} by its own frames; that export "
+            "is the buffer: push or reuse it directly (--continual.buffer.source=<it>)."
+        )
     if cfg.dataset.repo_id and cfg.datasets:
         raise CLIError("pass either --dataset.repo_id (one source) or --datasets (several), not both.")
     if cfg.dataset.root and not cfg.dataset.repo_id:

@@ -195,7 +195,7 @@ def run_forecast(cfg: ForecastCLIConfig) -> dict[str, Any]:
     def enc(indices, level, seed):
         return encode_frames(
             adapter, data, indices, preprocessor=preprocessor, batch_size=mc.batch_size, level=level,
-            generator_seed=seed, progress=False,
+            generator_seed=seed, progress=False, disagreement_steps=mc.disagreement_steps or None,
         )  # fmt: skip
 
     with seeded_context(task_seed(cfg.seed, n, RngPurpose.ENCODE_CONTEXT)), torch.no_grad():
@@ -237,7 +237,7 @@ def run_forecast(cfg: ForecastCLIConfig) -> dict[str, Any]:
         "old_tasks": list(cfg.continual.tasks),
         "new_task": cfg.new_task,
         "boundary": n,
-        "step2": step2_stats(result, heldout, new_enc["disagreement"]),
+        "step2": step2_stats(result, heldout, new_enc["disagreement"], steps=mc.disagreement_steps),
         "forecast": forecast,
     }
 

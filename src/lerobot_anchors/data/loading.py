@@ -11,6 +11,10 @@ stock ``lerobot-train``'s dataset factory reads (``--dataset.*``, ``--num_worker
   processes), sized against ``--continual.in_memory_limit_gb`` *before* anything is decoded;
   ``false``: a ``ConcatDataset`` of the LeRobot datasets, read item by item (with
   :class:`BatchPrefetcher`, in ``--num_workers`` DataLoader workers);
+* with ``buffer`` in frames mode (``--continual.buffer.source_mode``,
+  :mod:`lerobot_anchors.data.buffer_source`), the exported buffer is one more source of ``data``, after
+  the run's datasets (its rows are global indices ``buffer.offset + row``), with the run's windows, its
+  items shaped like the run's; it adds nothing to ``stats`` (batches normalise with the run's);
 * ``stats``: the (aggregated) dataset stats, camera stats replaced by ImageNet's with
   ``--dataset.use_imagenet_stats`` as in LeRobot's ``make_dataset``;
 * ``image_transforms``: LeRobot's ``ImageTransforms`` from ``--dataset.image_transforms.*``, applied to
@@ -50,6 +54,7 @@ class TrainingData:
     image_transforms: Callable | None
     camera_keys: list[str]
     setup_s: float  # time to build ``data`` (decoding + caching camera frames on the in-memory path)
+    buffer_dataset: Any = None  # frames mode: the exported buffer's LeRobotDataset (the last source of data)
 
 
 # ── pieces ─────────────────────────────────────────────────────────────────────────────────────────
@@ -157,6 +162,14 @@ def check_in_memory_budget(
             )
 
 
+@dataclasses.dataclass
+class _BudgetEntry:
+    """A data source for :func:`check_in_memory_budget` that is not a run dataset (an exported buffer)."""
+
+    meta: Any
+    repo_id: str
+
+
 # ── the dataset block of build_context ─────────────────────────────────────────────────────────────
 
 
@@ -167,11 +180,15 @@ def build_training_data(
     *,
     out_dir: Path,
     progress: bool = True,
+    buffer: Any = None,
 ) -> TrainingData:
     """Datasets, served data, stats and augmentations of a run (see the module docstring).
 
     ``frames`` are the run's :class:`~lerobot_anchors.train.sources.TaskFrames`: the in-memory path loads
-    only their episodes (all episodes when ``--continual.buffer.source`` replays frames of other runs).
+    only their episodes (all episodes when ``--continual.buffer.source`` is mapped back to the source
+    datasets, which may name frames of other tasks). ``buffer``: the run's
+    :class:`~lerobot_anchors.data.buffer_source.BufferReplay`; in frames mode the export is served as an
+    extra source (``None``: a buffer source, if any, is replayed by provenance).
     """
     from lerobot.datasets import LeRobotDataset
     from lerobot.datasets.factory import resolve_delta_timestamps
@@ -197,16 +214,31 @@ def build_training_data(
     lerobot_datasets = [_open(s) for s in sources]
     for s, ds in zip(sources, lerobot_datasets):
         check_finite(ds, s.repo_id)  # before any weight is built: NaN data is refused with its place
+    frames_mode = buffer is not None and buffer.frames
+    buffer_ds = None
+    if frames_mode:
+        buffer_ds = LeRobotDataset(
+            buffer.loaded.repo_id,
+            root=buffer.loaded.root,
+            delta_timestamps=delta_ts,
+            video_backend=backend,
+            tolerance_s=cfg.tolerance_s,
+        )
+        check_finite(buffer_ds, f"--continual.buffer.source={buffer.source}")
 
     t0 = time.perf_counter()
     if cc.in_memory:
         from lerobot_anchors.data.video_cache import decode_video_cache
         from lerobot_anchors.data.windows import ConcatWindowDataset, InMemoryWindowDataset
 
-        everything = bool(cc.buffer.source)
+        everything = bool(cc.buffer.source) and not frames_mode
         episodes = [used_episodes(p, s, frames, everything) for p, s in enumerate(sources)]
         cache_root = Path(out_dir) / "continual" / VIDEO_CACHE_DIR
-        check_in_memory_budget(cfg, sources, episodes, cache_root)
+        budget_sources, budget_episodes = list(sources), list(episodes)
+        if frames_mode:  # the export's frames are held in memory too (images: no video cache)
+            budget_sources.append(_BudgetEntry(buffer_ds.meta, f"--continual.buffer.source={buffer.source}"))
+            budget_episodes.append(np.arange(int(buffer_ds.meta.total_episodes)))
+        check_in_memory_budget(cfg, budget_sources, budget_episodes, cache_root)
         windows = []
         for p, (s, ds, eps) in enumerate(zip(sources, lerobot_datasets, episodes)):
             full = len(eps) == int(s.meta.total_episodes)
@@ -218,12 +250,34 @@ def build_training_data(
                     sub, num_workers=cfg.num_workers, progress=progress, memmap_dir=memmap, backend=backend
                 )
             windows.append(InMemoryWindowDataset(sub, progress=progress, video_frames=video))
-        data = ConcatWindowDataset(windows)
+        foreign = []
+        if frames_mode:
+            first = windows[0]
+            key_order = list(first.get_batch(first.indices[:1]))
+            windows.append(
+                InMemoryWindowDataset(
+                    buffer_ds,
+                    progress=progress,
+                    drop_columns=buffer.drop_keys,
+                    like_video=buffer.like_video,
+                    key_order=key_order,
+                )
+            )
+            foreign = [len(windows) - 1]
+        data = ConcatWindowDataset(windows, foreign=foreign)
         logger.info(
             "In-memory frames ready in %.1f s (%.1f MB).", time.perf_counter() - t0, data.nbytes / 1e6
         )
     else:
-        data = torch.utils.data.ConcatDataset(lerobot_datasets)
+        parts = list(lerobot_datasets)
+        if frames_mode:
+            from lerobot_anchors.data.buffer_source import BufferItems
+
+            key_order = list(lerobot_datasets[0][0])
+            parts.append(
+                BufferItems(buffer_ds, drop_keys=buffer.drop_keys, like_video=buffer.like_video, key_order=key_order)
+            )
+        data = torch.utils.data.ConcatDataset(parts)
     setup_s = time.perf_counter() - t0
 
     stats = meta0.stats
@@ -240,6 +294,7 @@ def build_training_data(
         image_transforms=make_image_transforms(cfg),
         camera_keys=list(meta0.camera_keys),
         setup_s=setup_s,
+        buffer_dataset=buffer_ds,
     )
 
 

@@ -163,6 +163,11 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
             ``hf_dataset`` row order, from :func:`~lerobot_anchors.data.video_cache.decode_video_cache`);
             ``None`` decodes them here with ``num_workers`` processes.
         num_workers: decoding processes when ``video_frames`` is not given.
+        drop_columns: columns not loaded nor served (an exported buffer's ``anchors.*`` bookkeeping, so
+            its batches have the keys of the run's own datasets).
+        like_video: ``image`` columns served with LeRobot's *video* layout: a one-frame window squeezed
+            to ``(C, H, W)`` (an exported buffer stores a run's video cameras as images).
+        key_order: the item key order to follow (default: the dataset's own items'), e.g. the run's.
 
     ``ds[i]`` equals ``dataset[row of i]``; ``ds.get_batch(indices)`` equals ``default_collate`` of
     ``[ds[i] for i in indices]`` and is the fast path (no per-frame Python loop).
@@ -176,6 +181,9 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
         progress: bool = True,
         video_frames: Mapping[str, torch.Tensor] | None = None,
         num_workers: int = 0,
+        drop_columns: Sequence[str] = (),
+        like_video: Sequence[str] = (),
+        key_order: Sequence[str] | None = None,
     ) -> None:
         super().__init__()
         meta = dataset.meta
@@ -192,6 +200,8 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
         self.image_transforms: Callable | None = getattr(dataset, "image_transforms", None)
         self.video_keys: list[str] = list(meta.video_keys)
         self.image_keys: list[str] = list(meta.image_keys) + self.video_keys
+        self.like_video: list[str] = [k for k in like_video if k in self.image_keys]
+        dropped = set(drop_columns)
 
         hf = dataset.hf_dataset
         if self.video_keys and video_frames is None:
@@ -200,12 +210,14 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
             video_frames = decode_video_cache(dataset, num_workers=num_workers, progress=progress)
         # LeRobot 0.6 puts the video frames first in an item, 0.7 after the pad masks: follow the item.
         self._key_order: list[str] | None = list(dataset[0]) if self.video_keys else None
+        if key_order is not None:
+            self._key_order = list(key_order)
         for key in self.video_keys:
             if key not in (video_frames or {}) or len(video_frames[key]) != len(hf):
                 raise ValueError(
                     f"video_frames must hold {len(hf)} decoded frames of {key!r} for dataset {self.repo_id!r}."
                 )
-        columns = self.video_keys + list(hf.column_names)  # LeRobot puts the video frames first
+        columns = self.video_keys + [c for c in hf.column_names if c not in dropped]  # video frames first
         lang = [c for c in columns if c in _LANGUAGE_COLUMNS]
         if lang:
             raise NotImplementedError(
@@ -224,7 +236,7 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
         # back as float32 and (1,) features as 0-d tensors): the stored tensors follow it exactly.
         reference = hf[0]
         self._columns: dict[str, torch.Tensor] = {}
-        non_image = [c for c in hf.column_names if c not in self.image_keys]
+        non_image = [c for c in hf.column_names if c not in self.image_keys and c not in dropped]
         numpy_view = hf.with_format("numpy", columns=non_image)[:] if non_image else {}
         for key in columns:
             if key in self.video_keys:
@@ -346,7 +358,7 @@ class InMemoryWindowDataset(torch.utils.data.Dataset):
                     pads[key] = pad if i == 0 else pad.clone()  # LeRobot gives each key its own mask
         for key, col in self._columns.items():
             value = col[window_rows.get(key, rows)]
-            if key in self.video_keys and len(self.delta_indices.get(key, ())) == 1:
+            if (key in self.video_keys or key in self.like_video) and len(self.delta_indices.get(key, ())) == 1:
                 value = value.squeeze(1)  # LeRobot squeezes a one-frame video window to (C, H, W)
             if key in self.image_keys:
                 value = value.to(torch.float32).div_(255.0)
@@ -403,6 +415,10 @@ class ConcatWindowDataset(torch.utils.data.Dataset):
         datasets: ``LeRobotDataset`` or :class:`InMemoryWindowDataset` objects, in concatenation order.
             All must share features and fps (:func:`check_same_features`) and delta indices.
         delta_indices: passed to every :class:`InMemoryWindowDataset` built here.
+        foreign: positions of datasets exempt from :func:`check_same_features` because their features
+            were checked against the first dataset's batches another way (an exported buffer replayed by
+            its own frames: ``image`` where the run has ``video``, no ``anchors.*`` columns served;
+            :mod:`lerobot_anchors.data.buffer_source`). Their batches must have the same keys.
     """
 
     def __init__(
@@ -411,6 +427,7 @@ class ConcatWindowDataset(torch.utils.data.Dataset):
         delta_indices: Mapping[str, Sequence[int]] | None = None,
         *,
         progress: bool = True,
+        foreign: Sequence[int] = (),
     ) -> None:
         super().__init__()
         if not datasets:
@@ -422,7 +439,10 @@ class ConcatWindowDataset(torch.utils.data.Dataset):
             for d in datasets
         ]
         names = [f"{i}:{d.repo_id}" for i, d in enumerate(self.datasets)]
-        check_same_features({n: d.meta for n, d in zip(names, self.datasets)})
+        self.foreign: frozenset[int] = frozenset(int(p) for p in foreign)
+        if 0 in self.foreign:
+            raise ValueError("ConcatWindowDataset: the first dataset is the reference and cannot be foreign.")
+        check_same_features({n: d.meta for i, (n, d) in enumerate(zip(names, self.datasets)) if i not in self.foreign})
         for n, d in zip(names[1:], self.datasets[1:]):
             if d.delta_indices != self.datasets[0].delta_indices:
                 raise ValueError(

@@ -7,7 +7,10 @@ costs gymnasium and numpy only.
 from __future__ import annotations
 
 import functools
+import logging
+import os
 import pickle
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -34,6 +37,38 @@ from lerobot_anchors.envs.metaworld_scenes import (
     parse_task_list,
     task_description,
 )
+
+logger = logging.getLogger(__name__)
+
+
+def choose_headless_gl() -> str | None:
+    """Set ``MUJOCO_GL`` for offscreen rendering when nobody chose one and there is no display.
+
+    MuJoCo's default (GLFW) needs an X display: without one, the first ``render()`` of a camera dataset
+    (``obs_type="pixels_agent_pos"``) fails deep inside MuJoCo. Here ``egl`` is picked when ``libEGL`` is
+    installed (a GPU's, or Mesa's software EGL), else ``osmesa`` (Mesa's software renderer, slower; logged
+    as a warning). Must run before MuJoCo is imported; returns the backend set, or ``None`` when
+    ``MUJOCO_GL`` or ``DISPLAY`` is already set, MuJoCo is already imported, or neither library exists.
+    """
+    if os.environ.get("MUJOCO_GL") or os.environ.get("DISPLAY") or "mujoco" in sys.modules:
+        return None
+    import ctypes.util
+
+    for backend, library in (("egl", "EGL"), ("osmesa", "OSMesa")):
+        if ctypes.util.find_library(library):
+            os.environ["MUJOCO_GL"] = backend
+            (logger.info if backend == "egl" else logger.warning)(
+                "No display and MUJOCO_GL unset: rendering offscreen with MUJOCO_GL=%s%s.",
+                backend,
+                "" if backend == "egl" else " (libEGL not found; Mesa's software renderer, slower)",
+            )
+            return backend
+    return None
+
+
+# Every MuJoCo import of this suite (MetaWorld's included) comes after this module's import: a headless
+# machine gets an offscreen backend before MuJoCo reads MUJOCO_GL.
+choose_headless_gl()
 
 
 @functools.cache
@@ -270,9 +305,19 @@ class MetaWorldPairsGymEnv(gym.Env):
         return self._observation(), float(reward), terminated, truncated, info
 
     def render(self) -> np.ndarray:
-        """Upright ``render_size`` RGB frame (uint8 HWC); needs ``MUJOCO_GL=egl`` on a headless machine."""
+        """Upright ``render_size`` RGB frame (uint8 HWC); on a headless machine ``MUJOCO_GL`` must be egl or
+        osmesa (chosen for you when unset, :func:`choose_headless_gl`)."""
+        import mujoco
+
+        try:
+            frame = self.metaworld_env.render()
+        except mujoco.FatalError as e:  # no OpenGL context: the one fix is the rendering backend
+            raise RuntimeError(
+                f"MuJoCo could not render (MUJOCO_GL={os.environ.get('MUJOCO_GL', '<unset>')}): {e}. On a machine "
+                "without a display, set MUJOCO_GL=egl (a GPU's or Mesa's EGL) or MUJOCO_GL=osmesa before starting."
+            ) from e
         # MetaWorld's corner2 camera renders upside down (LeRobot flips it the same way).
-        return np.ascontiguousarray(np.flip(self.metaworld_env.render(), (0, 1)))
+        return np.ascontiguousarray(np.flip(frame, (0, 1)))
 
     def close(self) -> None:
         if self._mw is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -49,7 +50,12 @@ def _save(fig: Figure, path: str | Path) -> Path:
     if out.suffix.lower() != ".png":
         raise ValueError(f"`path` must end in .png (these plots are written as PNG); got {str(out)!r}")
     out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, format="png", bbox_inches="tight")
+    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")  # a crash mid-write leaves the previous plot
+    try:
+        fig.savefig(tmp, format="png", bbox_inches="tight")
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     logger.info("wrote %s", out)
     return out
 

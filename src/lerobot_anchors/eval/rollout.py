@@ -9,6 +9,11 @@ Envs are always built with the installed LeRobot's own ``lerobot.envs.make_env``
 plugin's env types on both supported versions (``envs/lerobot_env.py``: ``create_envs`` on 0.6.1,
 ``sim_settings`` on 0.7). Only the shape of its result differs — ``{suite: {i: env}}`` vs
 ``{task: {0: env}}`` — so tasks are found by the text each env reports, never by position.
+
+LeRobot's own env types work the same way (``--env.type=metaworld``, ``--env.type=libero``, ...): their
+envs report ``task_description`` too, so a dataset recorded in such an env (its ``task`` strings are the
+env's descriptions, as LeRobot's LIBERO and Meta-World datasets are) is matched by text. What a stock type
+needs from us is in :func:`prepare_env_type` (docs/libero.md).
 """
 
 from __future__ import annotations
@@ -29,6 +34,21 @@ class EnvTask:
     group: str
     task_id: int
     description: str
+
+
+def prepare_env_type(env_cfg) -> None:
+    """Make the installed simulator of a stock LeRobot env type usable before ``make_env`` builds it.
+
+    ``metaworld``: MetaWorld 3.0.0's mocap weld no longer fits MuJoCo >= 3.17's ``eq_data`` rows, and every
+    env constructor then raises "could not broadcast input array from shape (11,) into shape (12,)";
+    :func:`lerobot_anchors.compat.patch_metaworld_mocap_welds` (also used by our own Meta-World suite)
+    writes MetaWorld's own weld. Envs are stepped in this process (``use_async_envs=False``), so the patch
+    reaches them. Other types need nothing.
+    """
+    if getattr(env_cfg, "type", None) == "metaworld":
+        from lerobot_anchors import compat
+
+        compat.patch_metaworld_mocap_welds()
 
 
 def _call_task_description(vec_env) -> str:
@@ -54,6 +74,7 @@ def discover_env_tasks(env_cfg) -> dict[str, EnvTask]:
     """
     from lerobot.envs import close_envs, make_env
 
+    prepare_env_type(env_cfg)
     envs = make_env(env_cfg, n_envs=1, use_async_envs=False)
     try:
         found: dict[str, EnvTask] = {}
@@ -76,6 +97,27 @@ def match_tasks_to_env(tasks: list[str], env_tasks: dict[str, EnvTask], env_type
     return {t: env_tasks[t] for t in tasks}
 
 
+def _episode_cap_kwargs(eval_fn, envs: dict, max_episode_steps: int | None) -> dict:
+    """How to cap rollouts at ``max_episode_steps`` with the installed LeRobot.
+
+    LeRobot 0.7's ``eval_policy_all`` takes ``max_episode_steps``; 0.6.1's reads the cap only from each
+    env's ``_max_episode_steps`` (``env.call``), so there it is lowered on the (in-process) single envs.
+    """
+    import inspect
+
+    if max_episode_steps is None:
+        return {}
+    if "max_episode_steps" in inspect.signature(eval_fn).parameters:
+        return {"max_episode_steps": int(max_episode_steps)}
+    for group_envs in envs.values():
+        for vec in group_envs.values():
+            for single in getattr(vec, "envs", ()):
+                for env in {id(single): single, id(single.unwrapped): single.unwrapped}.values():
+                    own = getattr(env, "_max_episode_steps", None)
+                    env._max_episode_steps = min(own, max_episode_steps) if own else max_episode_steps
+    return {}
+
+
 def evaluate_tasks(
     policy,
     env_cfg,
@@ -88,13 +130,21 @@ def evaluate_tasks(
     n_episodes: int,
     batch_size: int,
     seed: int,
+    max_episode_steps: int | None = None,
 ) -> dict[str, dict]:
-    """Success rate per task (dataset task string -> {"success": float, "successes": [...]})."""
+    """Success rate per task (dataset task string -> {"success": float, "successes": [...]}).
+
+    ``max_episode_steps`` caps every rollout below the env's own episode length (LeRobot 0.7's
+    ``--eval.max_episode_steps``): e.g. LeRobot's Meta-World env always runs 500 steps, LIBERO-Goal 300.
+    """
     from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
     from lerobot.scripts.lerobot_eval import eval_policy_all
     from lerobot.utils.random_utils import seeded_context
 
+    if max_episode_steps is not None and max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps={max_episode_steps} must be >= 1 (or None: the env's own length).")
     wanted = {(task_map[t].group, task_map[t].task_id): t for t in tasks}
+    prepare_env_type(env_cfg)
     envs = make_env(env_cfg, n_envs=min(batch_size, n_episodes), use_async_envs=False)
     selected: dict[str, dict] = {}
     try:
@@ -103,6 +153,7 @@ def evaluate_tasks(
                 if (group, task_id) in wanted:
                     selected.setdefault(group, {})[task_id] = vec
         env_pre, env_post = make_env_pre_post_processors(env_cfg=env_cfg, policy_cfg=policy_cfg)
+        cap = _episode_cap_kwargs(eval_policy_all, selected, max_episode_steps)
         with seeded_context(seed), torch.no_grad():
             info = eval_policy_all(
                 envs=selected,
@@ -113,6 +164,7 @@ def evaluate_tasks(
                 postprocessor=postprocessor,
                 n_episodes=n_episodes,
                 start_seed=seed,
+                **cap,
             )
     finally:
         close_envs(envs)  # closes the unselected ones; closing twice is harmless

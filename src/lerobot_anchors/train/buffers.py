@@ -3,6 +3,11 @@
 :func:`build_buffer` is the only entry point: it gives the configured strategy exactly what it declared
 it needs (a mining result, the policy) and returns ``(manifest, mining)``; it never branches on which
 strategy it is.
+
+With ``--continual.buffer.source`` the strategy is not run: the manifest is the export's selection,
+either in frames mode (:func:`manifest_from_frames`: the export's own frames, an extra data source,
+replayed at every task from task 0 on) or in provenance mode (:func:`manifest_from_source`: mapped back to
+this run's source datasets, replayed once past); :mod:`lerobot_anchors.data.buffer_source` decides which.
 """
 
 from __future__ import annotations
@@ -32,7 +37,15 @@ def manifest_path(ctx: RunContext, n: int):
 
 def load_manifest(ctx: RunContext, n: int) -> BufferManifest | None:
     path = manifest_path(ctx, n)
-    return BufferManifest.load(path) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        return BufferManifest.load(path)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise RunStateError(
+            f"{path} is corrupt ({type(exc).__name__}: {exc}); delete it and resume with --resume=true "
+            "(the boundary is mined again, deterministically)."
+        ) from None
 
 
 def build_buffer(ctx: RunContext, n: int, previous: BufferManifest | None):
@@ -49,7 +62,10 @@ def build_buffer(ctx: RunContext, n: int, previous: BufferManifest | None):
             push_buffer(ctx, n, existing)  # a push that failed (or was killed) is retried on resume
         return existing, None
     mining = None
-    if n == 0 or not strategy.replays:
+    replay = ctx.buffer_replay
+    if ctx.buffer_source is not None and replay is not None and replay.frames:
+        manifest = manifest_from_frames(ctx, n)  # knowledge from elsewhere: replayed from task 0 on
+    elif n == 0 or not strategy.replays:
         manifest = build_boundary(
             get_strategy("none")(), Boundary(ctx.past_data(n), Budget(0, "frames"), ctx.seed, n)
         )
@@ -158,6 +174,45 @@ def manifest_from_source(ctx: RunContext, n: int) -> BufferManifest:
         seed=ctx.seed,
         task_index=n,
         budget=Budget(int(keep.sum()), "frames"),
+        meta={"source_mode": "provenance", "buffer_source": source},
+    )
+
+
+def manifest_from_frames(ctx: RunContext, n: int) -> BufferManifest:
+    """Replay every selected frame of an exported buffer by its own frames (no source dataset needed).
+
+    Indices are global indices of the export, the run's last data source (``offset + row``); episode ids
+    continue the run's (``episode_offset +`` the export's episode); task ids are ``-1`` (the frames are not
+    a task of this run's order). The same manifest at every task, task 0 included.
+    """
+    from lerobot_anchors.data.buffer_source import FOREIGN_TASK_ID
+
+    replay, loaded = ctx.buffer_replay, ctx.buffer_source
+    indices = replay.global_indices()
+    logger.info(
+        "task %d: replaying the %d frames of %s=%s by its own frames (source_mode=frames)",
+        n,
+        len(indices),
+        "--continual.buffer.source",
+        replay.source,
+    )
+    return BufferManifest(
+        indices=indices,
+        reasons=np.asarray(loaded.reasons),
+        scores=np.asarray(loaded.scores, dtype=float),
+        episode_ids=replay.global_episodes(),
+        task_ids=np.full(len(indices), FOREIGN_TASK_ID, dtype=np.int64),
+        sampler=replay.sampler,
+        seed=ctx.seed,
+        task_index=n,
+        budget=Budget(len(indices), "frames"),
+        meta={
+            "source_mode": "frames",
+            "buffer_source": replay.source,
+            "buffer_repo_id": loaded.repo_id,
+            "offset": int(replay.offset),
+            "episode_offset": int(replay.episode_offset),
+        },
     )
 
 

@@ -51,6 +51,8 @@ class RunContext:
     postprocessor: Any = None
     tracker: Any = None  # experiment logger (wandb / trackio through compat), main process only
     buffer_source: Any = None  # a loaded --continual.buffer.source export, when given
+    # How it is replayed (data.buffer_source.BufferReplay: mode "frames" or "provenance"), when given.
+    buffer_replay: Any = None
     stop: Any = None  # a train.state.SafeStop while the run is driven, else None
     image_transforms: Any = None  # --dataset.image_transforms (training batches only)
     camera_keys: list = dataclasses.field(default_factory=list)
@@ -106,6 +108,13 @@ class RunContext:
             if train:
                 batch = apply_image_transforms(batch, self.image_transforms, self.camera_keys)
         return self.preprocessor(uint8_images_to_float(batch))
+
+    def batch_from_raw(self, indices) -> dict:
+        """The collated batch of these global frames as the data serves them (before the preprocessor)."""
+        data = self.data
+        if hasattr(data, "get_batch"):
+            return data.get_batch(list(indices))
+        return torch.utils.data.default_collate([data[int(i)] for i in indices])
 
     def start_batches(self, sampler, plan=None, task_index: int = 0):
         """The hook before a task's step loop: ``sampler = ctx.start_batches(sampler, plan, n)``.
@@ -204,22 +213,24 @@ def build_context(cfg, accelerator=None) -> RunContext:
     )
     from lerobot_anchors.train.preflight import preflight
 
-    preflight(ctx)  # budgets at every boundary, flags that would have no effect
-    # Env task mapping: a mismatch must fail before any training.
-    if cc.eval.enable and is_main:
-        from lerobot_anchors.eval.rollout import discover_env_tasks, match_tasks_to_env
-
-        ctx.env_tasks = match_tasks_to_env(order, discover_env_tasks(cfg.env), cfg.env.type)
+    preflight(ctx)  # budgets at every boundary, flags that would have no effect, env tasks (ctx.env_tasks)
     if cc.buffer.source:
+        from lerobot_anchors.data.buffer_source import plan_replay
         from lerobot_anchors.data.export import load_buffer
 
         ctx.buffer_source = load_buffer(cc.buffer.source)
+        # frames or provenance (a resumed run keeps its own); frames: features checked, metadata only
+        ctx.buffer_replay = plan_replay(cfg, sources, ctx.buffer_source, cdir=ctx.cdir)
 
     meta0 = sources[0].meta
     from lerobot_anchors.data.loading import build_training_data
 
-    td = build_training_data(cfg, sources, frames, out_dir=ctx.out, progress=ctx.show_progress)
+    td = build_training_data(
+        cfg, sources, frames, out_dir=ctx.out, progress=ctx.show_progress, buffer=ctx.buffer_replay
+    )
     ctx.lerobot_datasets, ctx.data, stats = td.lerobot_datasets, td.data, td.stats
+    if ctx.buffer_replay is not None:
+        check_buffer_replay(ctx)  # a frames-mode buffer's batches look like the run's, before any training
     ctx.image_transforms, ctx.camera_keys, ctx.data_setup_s = td.image_transforms, td.camera_keys, td.setup_s
     set_seed(ctx.seed, accelerator=accelerator)  # the initial weights, as in lerobot-train
     policy = make_policy(cfg=cfg.policy, ds_meta=meta0, rename_map=cfg.rename_map)
@@ -233,6 +244,29 @@ def build_context(cfg, accelerator=None) -> RunContext:
     if is_main:
         ctx.tracker = compat.make_experiment_logger(cfg)
     return ctx
+
+
+def check_buffer_replay(ctx: RunContext) -> None:
+    """Log and record how ``--continual.buffer.source`` is replayed; in frames mode, first compare one real
+    batch of the export's selected frames with one of the run's own (keys, dtypes, shapes, image range)."""
+    from lerobot_anchors.data.buffer_source import check_batches_match, write_record
+
+    replay = ctx.buffer_replay
+    if replay.frames and len(replay.loaded):
+        own = ctx.frames[ctx.order[0]].train[:2]
+        theirs = replay.global_indices()[:2]
+        check_batches_match(ctx.batch_from_raw(own), ctx.batch_from_raw(theirs), replay.source)
+    logger.info(
+        "--continual.buffer.source=%s: %d frames replayed in %s mode (%s)%s.",
+        replay.source,
+        len(replay.loaded),
+        replay.mode,
+        replay.reason,
+        ", as an extra data source from task 0 on, without the source dataset" if replay.frames else "",
+    )
+    if ctx.is_main:
+        ctx.cdir.mkdir(parents=True, exist_ok=True)
+        write_record(ctx.cdir, replay)
 
 
 def check_mining_memory(ctx: RunContext) -> None:

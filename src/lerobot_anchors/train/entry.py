@@ -74,7 +74,7 @@ def prepare_config(cfg) -> bool:
             "--continual.eval.enable=true (the default) needs an env to evaluate in: pass --env.type=... "
             "(e.g. fetch_goals) or --continual.eval.enable=false."
         )
-    _check_policy_for_strategy(cfg)
+    check_policy_for_strategy(cfg)
     from lerobot_anchors.train.preflight import check_flags_apply
 
     check_flags_apply(cc)
@@ -119,7 +119,7 @@ def map_save_freq(cfg, argv: list[str] | None = None) -> None:
     cc.save_freq = int(cfg.save_freq)
 
 
-def _check_policy_for_strategy(cfg) -> None:
+def check_policy_for_strategy(cfg) -> None:
     """Strategies that need the policy's internals need an adapter for its type (and that adapter's
     dependencies): say so now, not at the first task boundary. Also resolves the miner's step-2 rule
     when it was left to the policy (``heldout`` for diffusion, ``top_share`` for the VLAs)."""

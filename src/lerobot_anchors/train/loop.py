@@ -123,13 +123,27 @@ def _drive(ctx: RunContext, resuming: bool) -> dict:
 
 def _finish(ctx: RunContext, state: RunState) -> dict:
     if ctx.is_main:
-        write_results(ctx, state)
+        if not _results_current(ctx, state):  # the last evaluation wrote them already (unless resumed past it)
+            write_results(ctx, state)
         _log_final(ctx, state)
         logging.info("Continual run finished: %s", ctx.cdir)
     ctx.accelerator.wait_for_everyone()
     ctx.accelerator.end_training()
     metrics = ctx.cdir / "metrics.json"
     return read_json(metrics) if metrics.exists() else {}
+
+
+def _results_current(ctx: RunContext, state: RunState) -> bool:
+    """Whether ``metrics.json`` already covers every evaluation of ``state`` (so the plots are current too)."""
+    path = ctx.cdir / "metrics.json"
+    if not path.exists():
+        return False
+    try:
+        metrics = read_json(path)
+    except (OSError, ValueError):
+        return False
+    done = ctx.n_tasks if ctx.strategy.trains_jointly else sum(state.evaluated)
+    return bool(metrics.get("complete")) and metrics.get("tasks_evaluated") == done
 
 
 def joint_context(ctx: RunContext) -> RunContext:

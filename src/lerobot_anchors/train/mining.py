@@ -54,6 +54,7 @@ def encode(ctx: RunContext, indices: np.ndarray, *, level: float | None, seed: i
     from lerobot_anchors.adapters.encode import encode_frames
 
     world, rank = ctx.accelerator.num_processes, ctx.accelerator.process_index
+    steps = disagreement_steps(ctx)
     local = encode_frames(
         make_adapter(ctx.unwrapped),
         ctx.data,
@@ -64,6 +65,7 @@ def encode(ctx: RunContext, indices: np.ndarray, *, level: float | None, seed: i
         generator_seed=seed,
         shard=(rank, world),
         progress=ctx.show_progress,
+        disagreement_steps=steps or None,
     )
     parts = gather_object([local]) if world > 1 else [local]
     out: dict[str, np.ndarray] = {}
@@ -74,6 +76,11 @@ def encode(ctx: RunContext, indices: np.ndarray, *, level: float | None, seed: i
             full[p["positions"]] = p[key]
         out[key] = full
     return out
+
+
+def disagreement_steps(ctx: RunContext) -> int:
+    """``--continual.miner.disagreement_steps`` (0: the whole chunk; also where the config predates it)."""
+    return int(getattr(ctx.cc.miner, "disagreement_steps", 0) or 0)
 
 
 #: Extra seed-sequence entry of every random choice of the independent mining pass: its streams are
@@ -105,7 +112,9 @@ def episode_positions(global_frames, indices) -> np.ndarray:
     return out
 
 
-def step2_stats(result, heldout: np.ndarray | None, new_disagreement: np.ndarray | None) -> dict:
+def step2_stats(
+    result, heldout: np.ndarray | None, new_disagreement: np.ndarray | None, *, steps: int | None = None
+) -> dict:
     """What step 2 did at this boundary: the rule, threshold, set sizes and pass rate |D_OD| / |D_SID|.
 
     A pass rate of 1.0, or 0.0 with the fallback to the overlap set, means step 2 did not discriminate:
@@ -127,6 +136,9 @@ def step2_stats(result, heldout: np.ndarray | None, new_disagreement: np.ndarray
         "mu": result.thresholds.get("mu"),
         "sigma": result.thresholds.get("sigma"),
     }
+    if steps is not None:
+        # chunk steps compared from the current frame's action (0: the whole chunk)
+        out["disagreement_steps"] = int(steps)
     if heldout is not None and len(heldout):
         out["heldout"] = {"n": int(len(heldout)), "mean": float(np.mean(heldout)), "std": float(np.std(heldout))}
     if new_disagreement is not None and len(new_disagreement):
@@ -288,7 +300,7 @@ def write_mining_report(
     n_top = max(1, int(TOP_ANCHOR_SHARE * len(past.indices)))
     anchor_pos = episode_positions(ctx.global_frames, past.indices[result.anchor_indices[:n_top]])
     dis_pos = episode_positions(ctx.global_frames, np.asarray(new)[result.disagreement_indices])
-    step2 = step2_stats(result, heldout, new_enc.get("disagreement"))
+    step2 = step2_stats(result, heldout, new_enc.get("disagreement"), steps=disagreement_steps(ctx))
     report = {
         "task_index": n,
         "task": ctx.order[n],
@@ -373,7 +385,7 @@ def write_independent_report(ctx, n, past, new, old_enc, new_enc, result, heldou
             "heldout": "seeded bootstrap resample of the held-out old-task frames" if heldout is not None else None,
             "notes": notes,
             "summary": result.summary(),
-            "step2": step2_stats(result, heldout, new_enc.get("disagreement")),
+            "step2": step2_stats(result, heldout, new_enc.get("disagreement"), steps=disagreement_steps(ctx)),
             "forecast": _forecast_safe(ctx, n, past, old_enc, new_enc, result),
             "indices": past.indices,
             "scores": result.scores,

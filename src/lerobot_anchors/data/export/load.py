@@ -39,6 +39,12 @@ class LoadedBuffer:
     provenance: dict[str, Any]
     # The local-only facts (source roots, run dir, ...) when this machine exported it, else {}.
     local: dict[str, Any]
+    # (M,) int64: ``episode_index`` of each selected frame in the *exported* dataset (its own episodes, what
+    # a run replaying the export by its own frames counts them in; ``--continual.buffer.source_mode``).
+    rows_episode: np.ndarray | None = None
+    # ``meta/info.json`` fps and feature table of the exported dataset (checked against a replaying run's).
+    fps: int | None = None
+    features: dict[str, Any] | None = None
 
     def __len__(self) -> int:
         return int(len(self.source_index))
@@ -181,7 +187,7 @@ def load_buffer(
         )
     local_path = Path(ds.root) / LOCAL_PROVENANCE_FILE
     local = _read_json(local_path, "local buffer provenance") if local_path.is_file() else {}
-    cols = {key: column(ds, key) for key in ANCHOR_FEATURES}
+    cols = {key: column(ds, key) for key in (*ANCHOR_FEATURES, "episode_index")}
     sel = np.flatnonzero(cols["anchors.selected"].astype(bool))
     sel = sel[np.argsort(cols["anchors.order"][sel], kind="stable")]
     codes = cols["anchors.reason"][sel].astype(np.int64)
@@ -199,4 +205,7 @@ def load_buffer(
         rows=sel.astype(np.int64),
         provenance=prov,
         local=local,
+        rows_episode=cols["episode_index"][sel].astype(np.int64),
+        fps=int(ds.meta.fps),
+        features={k: dict(v) for k, v in ds.meta.features.items()},
     )

@@ -1,0 +1,146 @@
+"""Fault-injection harness shared by tests/test_reliability.py and benchmarks/fault_matrix.py.
+
+A run of ``lerobot-continual-train`` in a subprocess, with huggingface_hub routed to the loopback hub of
+tests/test_push.py, killed at named points through the hooks of ``lerobot_anchors.train.state``
+(``LEROBOT_ANCHORS_CRASH_AT`` / ``LEROBOT_ANCHORS_SIGNAL_AT``), and the outcome that must not depend on
+the faults: success and loss matrices, every boundary's manifest, the weights of every checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from lerobot_anchors.train.state import CRASH_ENV, SIGNAL_ENV
+
+CRASH_RC = 17  # maybe_crash's os._exit code: nothing of the run's own cleanup ran
+SIGTERM_RC = 143  # a run stopped at a safe point by SIGTERM
+HUB_TOKEN = "hf_fake_token_for_tests"
+
+
+def train_driver() -> str:
+    """``lerobot-continual-train`` with huggingface_hub routed to the loopback hub of tests/test_push.py."""
+    from test_push import DRIVER
+
+    head, sep, _ = DRIVER.partition("from lerobot_anchors.cli.buffer import main")
+    port = 'PORT = int(os.environ["FAKE_HUB_PORT"])'
+    assert sep and port in head, (
+        "tests/test_push.py's DRIVER changed: update reliability_helpers.train_driver"
+    )
+    # Without a hub (the uninterrupted run) the routing points at the closed discard port.
+    head = head.replace(port, 'PORT = int(os.environ.get("FAKE_HUB_PORT", "9"))')
+    return head + "from lerobot_anchors.cli.train import main\n\nmain()\n"
+
+
+def fault_env(tmp: Path, hub=None, **points: str) -> dict[str, str]:
+    """The subprocess environment: one thread, offline unless ``hub`` (loopback only, every proxy a closed
+    port), and the fault point(s) ``crash=`` / ``signal=`` (``step:<global step>``, ``mining:<n>``, ...)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_MODE": "disabled",
+           "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}  # fmt: skip
+    env.pop(CRASH_ENV, None)
+    env.pop(SIGNAL_ENV, None)
+    if hub is not None:
+        dead = "http://127.0.0.1:9"
+        env.pop("HF_HUB_OFFLINE")
+        env.update(
+            HF_ENDPOINT=hub.url, HF_TOKEN=HUB_TOKEN, HF_HUB_DISABLE_TELEMETRY="1",
+            HF_HUB_DISABLE_XET="1", HF_HOME=str(tmp / "hf_home"), FAKE_HUB_PORT=str(hub.port),
+            HTTPS_PROXY=dead, HTTP_PROXY=dead, ALL_PROXY=dead, NO_PROXY="127.0.0.1,localhost",
+        )  # fmt: skip
+    if "crash" in points:
+        env[CRASH_ENV] = points["crash"]
+    if "signal" in points:
+        env[SIGNAL_ENV] = points["signal"]
+    return env
+
+
+def run_train(tmp: Path, args: list[str], env: dict[str, str], timeout: float | None = None, prefix=()):
+    """One ``lerobot-continual-train`` process (``prefix``: e.g. ``["nice", "-n", "5"]``). ``timeout``
+    defaults to ``$RELIABILITY_TIMEOUT_S`` or 900 s (a tiny run takes ~1 min on an idle core; a shared
+    machine under heavy load needs more)."""
+    if timeout is None:
+        timeout = float(os.environ.get("RELIABILITY_TIMEOUT_S", "900"))
+    driver = tmp / "train_driver.py"
+    if not driver.exists():
+        tmp.mkdir(parents=True, exist_ok=True)
+        driver.write_text(train_driver())
+    cmd = [*prefix, sys.executable, str(driver), *args]
+    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+# torchcodec without FFmpeg (LeRobot 0.6.1 logs it at import): a library's warning, not a traceback of ours.
+_TORCHCODEC_NOISE = re.compile(
+    r"\[start of libtorchcodec loading traceback\].*?\[end of libtorchcodec loading traceback\]", re.DOTALL
+)
+
+
+def has_traceback(text: str) -> bool:
+    """Whether ``text`` (a run's stderr) holds a Python traceback, ignoring torchcodec's load warning."""
+    return "Traceback" in _TORCHCODEC_NOISE.sub("", text)
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def outcome(out: Path) -> dict:
+    """What must not depend on faults: success and loss matrices, every boundary's manifest, the final
+    weights and those of every numbered checkpoint (``checkpoints`` maps its name to the weights' sha256)."""
+    from lerobot_anchors.samplers import BufferManifest
+
+    cdir = out / "continual"
+    tasks = sorted((cdir / "tasks").iterdir())
+    ckpts = out / "checkpoints"
+    return {
+        "success": json.loads((cdir / "success_matrix.json").read_text())["matrix"],
+        "loss": np.array(json.loads((cdir / "loss_matrix.json").read_text())["matrix"], dtype=float),
+        "manifests": [BufferManifest.load(d / "buffer_manifest.json") for d in tasks],
+        "weights": _sha256(ckpts / "last" / "pretrained_model" / "model.safetensors"),
+        "checkpoints": {
+            p.name: _sha256(p / "pretrained_model" / "model.safetensors")
+            for p in sorted(ckpts.iterdir())
+            if p.name.isdigit() and (p / "pretrained_model" / "model.safetensors").is_file()
+        },
+        "metrics_complete": json.loads((cdir / "metrics.json").read_text())["complete"],
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class Fault:
+    """One command of a faulted run: its fault point, the hub's state, and the exit code it must end with."""
+
+    name: str
+    rc: int
+    crash: str | None = None
+    signal: str | None = None
+    hub_fails: bool = False  # the hub answers every commit with HTTP 500
+
+    def points(self) -> dict[str, str]:
+        return {k: v for k, v in (("crash", self.crash), ("signal", self.signal)) if v}
+
+
+def fault_schedule(steps_per_task: int, save_freq: int) -> list[Fault]:
+    """The kill points of a 2-task run, in order; each command resumes the previous one. The step points
+    lie before the first ``save_freq`` checkpoint, one past it mid-task 0, and mid-task 1."""
+    assert 1 < save_freq < steps_per_task, "save_freq must fall inside a task"
+    before_first = max(1, save_freq // 2)
+    past_first = save_freq + max(1, (steps_per_task - save_freq) // 4)
+    in_task1 = steps_per_task + max(1, min(save_freq, steps_per_task) // 2)
+    return [
+        Fault("before the first checkpoint", CRASH_RC, crash=f"step:{before_first}"),
+        Fault("mid-task past a save_freq checkpoint", CRASH_RC, crash=f"step:{past_first}"),
+        Fault("during mining (boundary 1 mined, manifest unwritten)", CRASH_RC, crash="mining:1"),
+        Fault("during buffer push (exported, not uploaded)", CRASH_RC, crash="push:1"),
+        Fault("hub down: push retried and fails cleanly", 1, hub_fails=True),
+        Fault("SIGTERM mid-task 1 (push retried first)", SIGTERM_RC, signal=f"step:{in_task1}"),
+        Fault("during evaluation 1 (rollouts done, unwritten)", CRASH_RC, crash="eval:1"),
+        Fault("resumed to the end", 0),
+    ]
