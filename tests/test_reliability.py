@@ -166,6 +166,40 @@ def test_corrupted_state_is_a_one_line_error_naming_the_file(tmp_path):
         RunState.load(path)
 
 
+def test_a_corrupt_buffer_manifest_met_on_resume_is_one_line_naming_the_file(tmp_path):
+    from types import SimpleNamespace
+
+    from lerobot_anchors.train.buffers import MANIFEST_FILE, load_manifest
+
+    ctx = SimpleNamespace(task_dir=lambda n: tmp_path / f"{n:02d}")
+    assert load_manifest(ctx, 1) is None  # not built yet: the boundary is mined
+    (tmp_path / "01").mkdir()
+    (tmp_path / "01" / MANIFEST_FILE).write_text('{"indices": [1, 2')
+    with pytest.raises(RunStateError, match=MANIFEST_FILE) as err:
+        load_manifest(ctx, 1)
+    assert str(tmp_path / "01" / MANIFEST_FILE) in str(err.value) and "--resume=true" in str(err.value)
+
+
+def test_a_plot_interrupted_mid_write_leaves_the_previous_png(tmp_path):
+    from matplotlib.figure import Figure
+
+    from lerobot_anchors.eval.plots import _save
+
+    out = tmp_path / "plots" / "success_matrix.png"
+    _save(Figure(), out)
+    before = out.read_bytes()
+    assert before.startswith(b"\x89PNG")
+
+    class Interrupted(Figure):
+        def savefig(self, fname, **kw):
+            Path(fname).write_bytes(b"\x89PNG half")  # a kill mid-write
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _save(Interrupted(), out)
+    assert out.read_bytes() == before and sorted(p.name for p in out.parent.iterdir()) == [out.name]
+
+
 def test_sigint_and_sigterm_are_a_request_to_stop_at_a_safe_point_and_a_second_one_stops_now():
     """The first signal only asks (the step loop checkpoints, then exits 130 / 143); the second interrupts."""
     import os
@@ -265,6 +299,9 @@ def test_flags_a_sampler_never_reads_are_warned_about_by_name(caplog):
 
     assert flags_without_effect(_flag_config("anchor", miner_k=3, buffer_budget=0.1)) == []
     assert flags_without_effect(_flag_config("random", miner_k=3)) == ["--continual.miner.k=3"]
+    measured = _flag_config("random", miner_k=3)
+    measured.miner.measure_concentration = True  # RandER's concentration is mined: the miner flags apply
+    assert flags_without_effect(measured) == []
     cc = _flag_config("none", miner_k=3, buffer_budget=0.2, replay_share=0.3)
     assert flags_without_effect(cc) == [
         "--continual.buffer.budget=0.2",

@@ -61,7 +61,8 @@ def flags_without_effect(cc) -> list[str]:
     :func:`check_flags_apply`; the sizes below only waste nothing, and study scripts share one flag list
     across samplers, so they are a warning. Without replay (``none``, ``joint``): ``--continual.buffer.*``
     (budget, unit), ``--continual.replay_share`` and ``--continual.miner.*``; with a replay sampler that
-    needs no policy internals (``fixed``, ``random``): ``--continual.miner.*``; with evaluation off:
+    needs no policy internals (``fixed``, ``random``) and measures no concentration: ``--continual.miner.*``;
+    with evaluation off:
     ``--continual.eval.*`` (its episodes, batch size, seed, ``all_tasks``; the held-out loss still runs).
     """
     import dataclasses
@@ -80,7 +81,9 @@ def flags_without_effect(cc) -> list[str]:
         share_default = next(f.default for f in dataclasses.fields(cc) if f.name == "replay_share")
         if cc.replay_share != share_default:
             flags.append(f"--continual.replay_share={cc.replay_share}")
-    if not strategy.replays or not strategy.needs_adapter:
+    # A replay sampler without policy internals still mines when it measures its anchor concentration.
+    mines = cc.miner.measure_concentration or cc.miner.independent_concentration
+    if not strategy.replays or not (strategy.needs_adapter or mines):
         flags += _changed(cc.miner, MinerConfig(), "continual.miner")
     if not cc.eval.enable:
         eval_default = ContinualEvalConfig()
