@@ -608,20 +608,15 @@ class ContinualReplay:
             start_batch=start_batch,
             optimizer=optimizer,
         )
+        from lerobot_anchors.data.loading import TrainCollate
+        from lerobot_anchors.data.windows import make_batch_loader
+
         ctx = self._ctx
-        collate = _TrainCollate(ctx.image_transforms, ctx.camera_keys)
+        collate = TrainCollate(ctx.image_transforms, ctx.camera_keys)
         generator = torch.Generator().manual_seed(self.seed * 1000 + n)  # the CLI prefetcher's seed
         data = ctx.data
         if hasattr(data, "get_batch"):  # in-memory windows (video cache included)
-            return torch.utils.data.DataLoader(
-                _Gather(data),
-                sampler=sampler,
-                batch_size=None,
-                collate_fn=collate,
-                num_workers=0,
-                pin_memory=pin_memory,
-                generator=generator,
-            )
+            return make_batch_loader(data, sampler, pin_memory=pin_memory, collate_fn=collate, generator=generator)
         workers = ctx.cfg.num_workers if num_workers is None else int(num_workers)
         if isinstance(sampler, _SelectingSampler) and workers:
             raise ValueError("per-step replay selection reads batches in step with training: use num_workers=0.")
@@ -706,30 +701,3 @@ class _SelectingSampler:
                 )
             )
             yield [*current.tolist(), *np.asarray(chosen, dtype=np.int64).tolist()]
-
-
-class _Gather:
-    """The in-memory windows as a map-style dataset whose key is a whole batch of global indices."""
-
-    def __init__(self, data: Any) -> None:
-        self.data = data
-
-    def __getitem__(self, indices: Sequence[int]) -> dict:
-        return self.data.get_batch(list(indices))
-
-
-class _TrainCollate:
-    """A training batch as the CLI's step loop has it: LeRobot's ``default_collate`` of the items (the
-    streamed path; in-memory batches arrive gathered), then ``--dataset.image_transforms`` on the cameras
-    (:func:`~lerobot_anchors.data.loading.apply_image_transforms`, sample by sample in LeRobot's order)."""
-
-    def __init__(self, transforms: Any, camera_keys: Sequence[str]) -> None:
-        self.transforms, self.camera_keys = transforms, list(camera_keys)
-
-    def __call__(self, items: Any) -> dict:
-        import torch
-
-        from lerobot_anchors.data.loading import apply_image_transforms
-
-        batch = items if isinstance(items, dict) else torch.utils.data.default_collate(items)
-        return apply_image_transforms(batch, self.transforms, self.camera_keys)

@@ -325,14 +325,16 @@ class _Plan:
         return len(self.batches)
 
 
-class _Collate:
-    """``default_collate`` plus the training augmentations, run in the loader's workers."""
+class TrainCollate:
+    """A training batch as the step loop has it: ``default_collate`` of LeRobot's items (or a batch the
+    in-memory windows already gathered), then the training augmentations. Picklable: it runs in the
+    loader's workers."""
 
     def __init__(self, transforms: Callable | None, camera_keys: Sequence[str]) -> None:
         self.transforms, self.camera_keys = transforms, list(camera_keys)
 
-    def __call__(self, items: list[dict]) -> dict:
-        batch = torch.utils.data.default_collate(items)
+    def __call__(self, items: list[dict] | dict) -> dict:
+        batch = items if isinstance(items, dict) else torch.utils.data.default_collate(items)
         return apply_image_transforms(batch, self.transforms, self.camera_keys)
 
 
@@ -349,7 +351,7 @@ class BatchPrefetcher:
     def __init__(self, dataset, cfg, transforms: Callable | None, camera_keys: Sequence[str]) -> None:
         self.plan = _Plan()
         self.dataset, self.cfg = dataset, cfg
-        self.collate = _Collate(transforms, camera_keys)
+        self.collate = TrainCollate(transforms, camera_keys)
         self.loader = None
         self._it = None
         self._pending: deque[list[int]] = deque()

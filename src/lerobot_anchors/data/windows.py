@@ -523,18 +523,23 @@ def make_batch_loader(
     batch_sampler: Iterable[Sequence[int]],
     *,
     pin_memory: bool = False,
+    collate_fn: Callable[[Batch], Batch] | None = None,
+    generator: torch.Generator | None = None,
 ) -> torch.utils.data.DataLoader:
     """A ``DataLoader`` that yields ``dataset.get_batch(b)`` for each index list ``b`` of ``batch_sampler``.
 
     The sampler is passed as ``sampler`` with ``batch_size=None`` so the loader hands each whole list to
     :meth:`get_batch` and does no per-sample collation; batches equal ``default_collate`` of the items.
-    No workers: batches cost well under a millisecond, far less than worker IPC would.
+    No workers: batches cost well under a millisecond, far less than worker IPC would. ``collate_fn`` runs
+    on each gathered batch (e.g. the training augmentations); ``generator`` is the loader's own RNG, so
+    iterating it does not draw from the global torch RNG.
     """
     return torch.utils.data.DataLoader(
         _BatchView(dataset),
         sampler=batch_sampler,
         batch_size=None,
-        collate_fn=_identity,
+        collate_fn=collate_fn or _identity,
         num_workers=0,
         pin_memory=pin_memory,
+        generator=generator,
     )

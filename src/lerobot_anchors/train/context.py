@@ -100,11 +100,7 @@ class RunContext:
         train = isinstance(indices, TrainIndices)
         batch = self.prefetcher.take(indices) if train and self.prefetcher is not None else None
         if batch is None:
-            data = self.data
-            if hasattr(data, "get_batch"):  # in-memory windows: one vectorised gather
-                batch = data.get_batch(list(indices))
-            else:
-                batch = torch.utils.data.default_collate([data[int(i)] for i in indices])
+            batch = self.batch_from_raw(indices)
             if train:
                 batch = apply_image_transforms(batch, self.image_transforms, self.camera_keys)
         return self.preprocessor(uint8_images_to_float(batch))
@@ -112,7 +108,7 @@ class RunContext:
     def batch_from_raw(self, indices) -> dict:
         """The collated batch of these global frames as the data serves them (before the preprocessor)."""
         data = self.data
-        if hasattr(data, "get_batch"):
+        if hasattr(data, "get_batch"):  # in-memory windows: one vectorised gather
             return data.get_batch(list(indices))
         return torch.utils.data.default_collate([data[int(i)] for i in indices])
 
