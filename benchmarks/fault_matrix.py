@@ -6,7 +6,7 @@ uninterrupted_run`` (``tests/reliability_helpers.py``: before the first checkpoi
 ``save_freq`` checkpoint, during mining, between a buffer's export and its upload, with the hub down, a
 real SIGTERM mid-task 1, during an evaluation), on a configuration whose success matrix is not all zeros:
 the studies' fetch_goals push dataset (50 demos per task), the [32,64,128] diffusion U-Net, DDIM 10 steps,
-``--continual.sampler=anchor`` with a 1 % buffer pushed to the loopback hub of tests/test_push.py, 20
+``--continual.sampler=anchor`` with a 1 % buffer pushed to the loopback hub of tests/hub_support.py, 20
 evaluation episodes per entry. Compared: the sha256 of every numbered checkpoint's weights both runs wrote
 (every task-end and ``save_freq`` checkpoint), the final weights, loss matrix, success matrix and every
 boundary's buffer manifest; also that no pushed file names a local path or the user, and that the hub token
@@ -16,16 +16,19 @@ Resumable-ish: the uninterrupted run is reused once complete, and the faulted ru
 after the last one finished (``<work>/progress.json``; the in-memory hub of an interrupted benchmark is
 lost, so its pushed-file check then covers only what the restarted benchmark saw).
 
-Usage (one thread, one process: the machine is shared)::
+Usage (one thread, one process: the machine is shared; the dataset first, once)::
 
-    OMP_NUM_THREADS=1 nice -n 5 python benchmarks/fault_matrix.py --work /tmp/faults --steps 600 \
-        --json docs/results/reliability_faults.json
+    lerobot-anchors-generate --suite=fetch_goals --tasks=[push_left,push_right,push_far] \
+        --episodes_per_task=50 --repo_id=local/fetch_goals_push --root=outputs/fault_matrix/data_fetch_goals_push_50ep
+    OMP_NUM_THREADS=1 python benchmarks/fault_matrix.py --steps 600 --json docs/results/reliability_faults.json
+
+Every training run is a process (``reliability_helpers.run_train``: the console script with huggingface_hub
+routed to the loopback hub), started under ``nice -n <--nice>``.
 """
 
 from __future__ import annotations
 
 import argparse
-import getpass
 import json
 import logging
 import os
@@ -40,11 +43,13 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT / "tests"))  # the shared harness and the loopback hub live with the tests
 
+from hub_support import FakeHub, machine_markers  # noqa: E402
 from reliability_helpers import HUB_TOKEN, fault_env, fault_schedule, has_traceback, outcome, run_train  # noqa: E402
 
 logger = logging.getLogger("fault_matrix")
 
-DATA = "/work/coord/s3/studies/data_fetch_goals_push_50ep"
+WORK = Path("outputs/fault_matrix")  # relative to the working directory, as the other benchmarks' outputs
+DATA = WORK / "data_fetch_goals_push_50ep"
 REPO_ID = "local/fetch_goals_push"
 TASKS = ["push the block to the left", "push the block to the right"]
 
@@ -89,12 +94,6 @@ def _log(work: Path, name: str, res) -> Path:
     return path
 
 
-def _machine_markers(*paths: Path) -> list[str]:
-    user = getpass.getuser()
-    markers = {os.path.expanduser("~"), *(str(p) for p in paths), f"/{user}/", f"-of-{user}"}
-    return sorted(m for m in markers if len(m) > 1)
-
-
 def uninterrupted(a: argparse.Namespace, work: Path, progress: dict) -> dict:
     out = work / "uninterrupted"
     if "uninterrupted" in progress and (out / "continual" / "metrics.json").exists():
@@ -113,8 +112,6 @@ def uninterrupted(a: argparse.Namespace, work: Path, progress: dict) -> dict:
 
 
 def faulted(a: argparse.Namespace, work: Path, progress: dict) -> list[dict]:
-    from test_push import FakeHub
-
     out = work / "faulted"
     if not progress["stages"]:
         shutil.rmtree(out, ignore_errors=True)
@@ -140,7 +137,7 @@ def faulted(a: argparse.Namespace, work: Path, progress: dict) -> list[dict]:
             stage = {
                 "stage": i, "fault": fault.name, "point": fault.crash or fault.signal, "expected_rc": fault.rc,
                 "rc": res.returncode, "traceback": has_traceback(text), "token_in_log": HUB_TOKEN in text,
-                "wall_s": round(time.monotonic() - t0, 1), "log": str(log),
+                "wall_s": round(time.monotonic() - t0, 1), "log": str(log.relative_to(work)),
             }  # fmt: skip
             logger.info("stage %d (%s): exit %d (expected %d), %.0f s", i, fault.name, res.returncode, fault.rc,
                         stage["wall_s"])  # fmt: skip
@@ -150,7 +147,7 @@ def faulted(a: argparse.Namespace, work: Path, progress: dict) -> list[dict]:
             _save_progress(work, progress)
         if not ran:  # every stage was done by an earlier invocation: its hub is gone, keep its findings
             return progress["stages"]
-        markers = _machine_markers(work, Path(a.data), REPO_ROOT)
+        markers = machine_markers(work.resolve(), Path(a.data).resolve(), REPO_ROOT)
         for rel, data in hub.files.items():
             text = data.decode("utf-8", errors="replace")
             leaks += [f"{rel}: {m}" for m in markers if m in text]
@@ -216,7 +213,7 @@ def render_md(r: dict) -> str:
         f"**{st['steps_per_task']} steps per task**, `--continual.save_freq={st['save_freq']}`, "
         f"{st['eval_episodes']} evaluation episodes per (task, entry), the [32,64,128] diffusion U-Net "
         "(DDIM 10 steps, lr 3e-4, batch 64, horizon 16, 2 obs / 8 action steps); the faulted run pushes each "
-        "buffer to the loopback hub of tests/test_push.py.",
+        "buffer to the loopback hub of tests/hub_support.py.",
         "",
         "| artifact | identical |",
         "|---|---|",
@@ -257,9 +254,17 @@ def render_md(r: dict) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--work", type=Path, default=Path("/tmp/fault_matrix"), help="where both runs are written")
-    p.add_argument("--data", default=DATA, help="the fetch_goals push dataset (50 demos per task)")
-    p.add_argument("--repo_id", default=REPO_ID)
+    p.add_argument(
+        "--work", type=Path, default=WORK, help="where both runs, their logs and progress.json are written"
+    )
+    p.add_argument(
+        "--data",
+        type=Path,
+        default=DATA,
+        help="the fetch_goals push dataset, 50 demos per task (lerobot-anchors-generate --suite=fetch_goals "
+        "--tasks=[push_left,push_right,push_far] --episodes_per_task=50 --root=<this>)",
+    )
+    p.add_argument("--repo_id", default=REPO_ID, help="the dataset's repo id (as generated)")
     p.add_argument("--steps", type=int, default=600, help="steps per task")
     p.add_argument("--save_freq", type=int, default=250, help="a mid-task checkpoint every this many steps")
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per (task, entry)")
@@ -267,6 +272,13 @@ def main() -> None:
     p.add_argument("--nice", type=int, default=5, help="niceness of every training process")
     p.add_argument("--json", type=Path, default=None, help="write the result here (also printed)")
     a = p.parse_args()
+    if not (a.data / "meta" / "info.json").is_file():
+        p.error(
+            f"--data={a.data} holds no LeRobot dataset (no meta/info.json); generate it with "
+            f"`lerobot-anchors-generate --suite=fetch_goals --tasks=[push_left,push_right,push_far] "
+            f"--episodes_per_task=50 --repo_id={a.repo_id} "
+            f"--root={a.data}` or pass --data=<its folder>"
+        )
     a.prefix = ["nice", "-n", str(a.nice)] if a.nice else []
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     a.work.mkdir(parents=True, exist_ok=True)
@@ -293,7 +305,7 @@ def main() -> None:
             "tasks": TASKS,
             "dataset": a.repo_id,
             "sampler": "anchor",
-            "args": run_args(a, Path("<out>"), push=True),
+            "args": [x.replace(str(a.data), "<data>") for x in run_args(a, Path("<out>"), push=True)],
         },  # fmt: skip
         "uninterrupted_wall_s": ref["wall_s"],
         "faulted_wall_s": round(sum(s["wall_s"] for s in stages), 1),

@@ -5,23 +5,35 @@ Used by the demo (``examples/demo.py``) and the studies (``benchmarks/study.py``
 side. A job whose ``continual/metrics.json`` says ``complete`` is never rerun; a job that was
 interrupted is resumed (``--resume=true``) from its last checkpoint. Results are collected from the
 jobs' own files, so a study can be spread over several sessions.
+
+A finished run's small files (matrices, metrics, state, mining summaries, buffer stats and manifests,
+the exact command, versions and wall time; well under 1 MB) are copied by :func:`export_run` into a
+folder that is committed to the repository (``docs/results/runs/...``), every machine path in them
+rewritten to a placeholder (``<runs>``, ``<root>``, ``<venv>``, ``<home>``, else ``<local path>``). A committed
+run is done on every machine: the studies never retrain it and summarise from the committed copies only,
+so a queue outlives the machine that ran part of it.
 """
 
 from __future__ import annotations
 
+import datetime as _dt
 import json
 import logging
 import os
+import re
+import shutil
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 logger = logging.getLogger(__name__)
+
 
 def tracking_off() -> list[str]:
     """The flag that turns the installed LeRobot's experiment tracker off for local batch jobs: ``wandb`` is
@@ -279,6 +291,220 @@ def load_run(out_dir: Path) -> dict | None:
     return {"tasks": sm["tasks"], "c": c, "final": c[:, -1], "joint": False, "metrics": metrics}
 
 
+# --------------------------------------------------------------------------------------------------------
+# committed runs: the small files of a finished run, without machine paths
+# --------------------------------------------------------------------------------------------------------
+RUN_RECORD = "run.json"  # the committed copy's own record: command, versions, wall time, files
+# continual/ files copied as they are (paths rewritten); continual/tasks/<NN>_<slug>/ files below.
+EXPORT_TOP_FILES = ("success_matrix.json", "loss_matrix.json", "metrics.json", "state.json", "config.json")
+EXPORT_TASK_FILES = (
+    "eval.json",
+    "buffer_stats.json",
+    "buffer_manifest.json",
+    "replay_counts.json",
+    "mining_report.json",
+    "independent_mining.json",
+)
+# Per-frame arrays that make a mining file large (hundreds of KB at the studies' sizes) and are not
+# needed to read a result: the overlap / disagreement sets of the new task and the independent pass's
+# score of every past frame. Their sizes stay in the report's summary; the top anchors stay.
+EXPORT_DROP_KEYS = {
+    "mining_report.json": ("overlap_new_indices", "disagreement_new_indices", "new_disagreement"),
+    "independent_mining.json": ("indices", "scores"),
+}
+MAX_RUN_BYTES = 1_000_000  # warn above: a committed run is meant to stay well under 1 MB
+LOCAL_PATH = "<local path>"
+# An absolute POSIX path inside a string ("--dataset.root=/x/y", "saved to /x/z", "~/data"): a "/" or
+# "~/" not preceded by a word char, ".", "-", "~", "/" or a placeholder's ">", and not followed by "/" (so
+# "a/b" task names, repo ids, "https://host/x" URLs and "<runs>/x" are left alone).
+_ABS_PATH = re.compile(r"(?<![\w.~/<>-])(?:~/|/(?!/))[^\s\"'`,;()\[\]{}<>|=]*")
+
+
+def path_placeholders(runs: Path | None = None, root: Path | None = None) -> list[tuple[str, str]]:
+    """(machine path, placeholder) pairs, longest first: ``--runs`` -> ``<runs>``, the repository ->
+    ``<root>``, this Python's environment -> ``<venv>``, the home folder -> ``<home>``. Each path is listed as
+    given and resolved (a symlinked temp dir has two spellings)."""
+    pairs: list[tuple[str, str]] = []
+    for path, ph in (
+        (runs, "<runs>"),
+        (root or Path(__file__).resolve().parents[1], "<root>"),
+        (Path(sys.prefix), "<venv>"),
+        (Path.home(), "<home>"),
+    ):
+        if path is None:
+            continue
+        for spelling in {str(Path(path)), str(Path(path).resolve())}:
+            if len(spelling) > 1 and Path(spelling).is_absolute():
+                pairs.append((spelling.rstrip("/"), ph))
+    return sorted(set(pairs), key=lambda kv: -len(kv[0]))
+
+
+def scrub_paths(obj: Any, placeholders: Sequence[tuple[str, str]]) -> Any:
+    """``obj`` (JSON-like) with every machine path in its strings (keys too) rewritten: a known prefix to
+    its placeholder (``/x/runs/fetch_goals/...`` -> ``<runs>/fetch_goals/...``), any other absolute path to
+    ``<local path>``. Committed results name files relative to a placeholder, never this machine."""
+    if isinstance(obj, dict):
+        return {scrub_paths(k, placeholders): scrub_paths(v, placeholders) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [scrub_paths(v, placeholders) for v in obj]
+    if not isinstance(obj, str) or "/" not in obj:
+        return obj
+    text = obj
+    for path, ph in placeholders:
+        text = re.sub(re.escape(path) + r"(?=$|[/\s\"'`,;:)\]}=])", lambda _m, ph=ph: ph, text)
+    return _ABS_PATH.sub(lambda m: m.group(0) if len(m.group(0)) <= 1 else LOCAL_PATH, text)
+
+
+def absolute_paths(obj: Any) -> list[str]:
+    """Every absolute path left in the strings of ``obj`` (what :func:`scrub_paths` must leave none of)."""
+    found: list[str] = []
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            found += absolute_paths(k) + absolute_paths(v)
+    elif isinstance(obj, (list, tuple)):
+        for v in obj:
+            found += absolute_paths(v)
+    elif isinstance(obj, str):
+        found += [m.group(0) for m in _ABS_PATH.finditer(obj) if len(m.group(0)) > 1]
+    return found
+
+
+def is_committed(dest: Path) -> bool:
+    """A committed copy of a finished run: its record and a complete ``continual/metrics.json``."""
+    return (Path(dest) / RUN_RECORD).is_file() and load_run(dest) is not None
+
+
+def _versions() -> dict[str, str | None]:
+    """The runner's package versions (the environment that trained the run when exported as it ends)."""
+    import platform
+    from importlib import metadata
+
+    def version(dist: str) -> str | None:
+        try:
+            return metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            return None
+
+    try:
+        import lerobot_anchors
+
+        source = lerobot_anchors.__version__
+    except ImportError:
+        source = None
+    return {
+        "lerobot_policy_anchors": version("lerobot_policy_anchors") or source,
+        "lerobot": version("lerobot"),
+        "torch": version("torch"),
+        "python": platform.python_version(),
+    }
+
+
+def _git_commit(root: Path) -> str | None:
+    """The repository's checked-out commit, read from ``.git`` (no subprocess); None when not a checkout."""
+    git = Path(root) / ".git"
+    try:
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref: "):
+            return head or None
+        ref = head[5:]
+        if (git / ref).is_file():
+            return (git / ref).read_text().strip()
+        for line in (git / "packed-refs").read_text().splitlines():
+            if line.endswith(" " + ref):
+                return line.split(" ", 1)[0]
+    except OSError:
+        return None
+    return None
+
+
+def run_wall_seconds(log: Path | None) -> float | None:
+    """Seconds between the first and last LeRobot log line of a run's (last) invocation in its log."""
+    if log is None or not Path(log).exists():
+        return None
+    text = Path(log).read_text(errors="replace").split("\n$ ")[-1]
+    stamps = re.findall(r"^INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)", text, flags=re.M)
+    if len(stamps) < 2:
+        return None
+    t = [_dt.datetime.strptime(x, "%Y-%m-%d %H:%M:%S") for x in (stamps[0], stamps[-1])]
+    return (t[1] - t[0]).total_seconds()
+
+
+def export_run(
+    out_dir: Path,
+    dest: Path,
+    *,
+    command: Sequence[str],
+    placeholders: Sequence[tuple[str, str]],
+    record: dict[str, Any] | None = None,
+    log: Path | None = None,
+) -> dict[str, Any]:
+    """Copy a finished run's small files to ``dest`` (the committed copy), machine paths rewritten.
+
+    ``dest`` mirrors the run's ``continual/`` layout (so :func:`load_run` reads it like the run itself):
+    the matrices, ``metrics.json``, ``state.json`` and ``config.json``, and per task the evaluation,
+    buffer statistics, buffer manifest, replay counts and mining reports without their per-frame arrays
+    (:data:`EXPORT_DROP_KEYS`); no checkpoint, latent or plot. ``run.json`` holds ``record`` (condition,
+    order, seed, ...), the exact command, the package versions, the repository commit, the wall time (from
+    ``log``) and every file with its size. Written to a temporary folder and renamed into place, so a
+    crash never leaves half a committed run. Refuses a run that is not complete.
+    """
+    out_dir, dest = Path(out_dir), Path(dest)
+    if load_run(out_dir) is None:
+        raise ValueError(f"{out_dir} is not a finished run (continual/metrics.json is missing or not complete)")
+    cdir = out_dir / "continual"
+    tmp = dest.with_name(f".{dest.name}.exporting-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    files: dict[str, int] = {}
+    dropped: dict[str, list[str]] = {}
+
+    def copy_json(src: Path, rel: str) -> None:
+        try:
+            data = json.loads(src.read_text())
+        except (OSError, ValueError) as exc:
+            logger.warning("export: %s unreadable (%s); not copied", rel, exc)
+            return
+        drop = [k for k in EXPORT_DROP_KEYS.get(src.name, ()) if isinstance(data, dict) and k in data]
+        for k in drop:
+            data.pop(k)
+        if drop:
+            dropped[rel] = drop
+        text = json.dumps(scrub_paths(data, placeholders), indent=1)
+        target = tmp / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(text + "\n")
+        files[rel] = len(text) + 1
+
+    for name in EXPORT_TOP_FILES:
+        if (cdir / name).is_file():
+            copy_json(cdir / name, f"continual/{name}")
+    for tdir in sorted((cdir / "tasks").glob("[0-9][0-9]_*")):
+        for name in EXPORT_TASK_FILES:
+            if (tdir / name).is_file():
+                copy_json(tdir / name, f"continual/tasks/{tdir.name}/{name}")
+    info = {
+        **(record or {}),
+        "command": scrub_paths(" ".join(command), placeholders),
+        "versions": _versions(),
+        "git_commit": _git_commit(Path(__file__).resolve().parents[1]),
+        "wall_s": run_wall_seconds(log),
+        "exported_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "dropped_keys": dropped,
+        "files": files,
+        "total_bytes": sum(files.values()),
+    }
+    info = scrub_paths(info, placeholders)
+    (tmp / RUN_RECORD).write_text(json.dumps(info, indent=1) + "\n")
+    if info["total_bytes"] > MAX_RUN_BYTES:
+        logger.warning("export: %s is %d bytes (> %d): check what grew", dest.name, info["total_bytes"], MAX_RUN_BYTES)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    old = dest.with_name(f".{dest.name}.replaced-{os.getpid()}")
+    if dest.exists():
+        dest.rename(old)
+    tmp.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
+    return info
+
+
 def format_matrix(c: np.ndarray, tasks: Sequence[str], width: int = 18) -> str:
     head = " " * width + "".join(f"{'after ' + str(j):>10}" for j in range(len(tasks)))
     lines = [head]
@@ -286,3 +512,50 @@ def format_matrix(c: np.ndarray, tasks: Sequence[str], width: int = 18) -> str:
         cells = "".join(f"{'-' if np.isnan(v) else f'{v:.2f}':>10}" for v in c[i])
         lines.append(f"{t[: width - 1]:<{width}}{cells}")
     return "\n".join(lines)
+
+
+# --------------------------------------------------------------------------------------------------------
+# sharing a first task between runs
+# --------------------------------------------------------------------------------------------------------
+def clone_first_task(base: Path, out: Path, steps: int) -> bool:
+    """Start ``out`` from ``base``'s finished first task, as a crashed-and-resumed run would.
+
+    Exact, not an approximation: task 0 never replays (its buffer is empty whatever the sampler), every
+    task starts from an RNG reseeded with (seed, task), and the trainer's resume is tested to reproduce
+    an uninterrupted run. It saves a third of the training of every condition after the first (the
+    studies, ``benchmarks/study.py``) and half of the demo's (``examples/demo.py``). ``out`` gets task 0's
+    checkpoint (with its ``last`` and ``task_00_<task>`` links), task 0's folder and ``continual/state.json``
+    trimmed to task 0; run the trainer on ``out`` with ``--resume=true`` and its own flags. Returns False
+    (and copies nothing) when ``out`` exists or ``base`` has no finished and evaluated task 0.
+    """
+    ckpt = base / "checkpoints" / f"{steps:06d}"
+    state_path = base / "continual" / "state.json"
+    if out.exists() or not ckpt.exists() or not state_path.exists():
+        return False
+    state = json.loads(state_path.read_text())
+    if not (state["trained"][0] and state["evaluated"][0]):
+        return False
+    n = len(state["tasks"])
+    state.update(
+        trained=[True] + [False] * (n - 1),
+        evaluated=[True] + [False] * (n - 1),
+        success=[[row[0]] + [None] * (n - 1) for row in state["success"]],
+        loss=[[row[0]] + [None] * (n - 1) for row in state["loss"]],
+        global_step=steps,
+    )
+    tmp = out.with_name(f"{out.name}.cloning-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(ckpt, tmp / "checkpoints" / ckpt.name, symlinks=True)
+    (tmp / "checkpoints" / "last").symlink_to(ckpt.name)
+    for link in (base / "checkpoints").glob("task_00_*"):  # the stable name lerobot-eval is pointed at
+        if link.is_symlink() and Path(os.readlink(link)).name == ckpt.name:
+            (tmp / "checkpoints" / link.name).symlink_to(ckpt.name)
+    task0 = next((base / "continual" / "tasks").glob("00_*"))
+    shutil.copytree(task0, tmp / "continual" / "tasks" / task0.name)
+    (tmp / "continual" / "state.json").write_text(json.dumps(state, indent=2))
+    try:
+        tmp.rename(out)
+    except OSError:  # another invocation cloned it first
+        shutil.rmtree(tmp, ignore_errors=True)
+        return False
+    return True

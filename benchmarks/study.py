@@ -5,22 +5,31 @@
     python benchmarks/study.py --study ablation --suite fetch_goals
     python benchmarks/study.py --study buffer_sweep --suite fetch_goals
 
-Design (issue 16):
+Design (issues 16, 22):
 
-* Every (condition, task order, training seed) is one ``lerobot-continual-train`` run under ``--runs``.
-  Default: all 6 orders of the 3-task sequence (``--orders=all``), ``--seeds=2``, ``--eval_episodes=100``
-  per matrix entry, the competent CPU policy (docs/results/competence_fetch_goals.md).
-* **Reference runs**: for every buffer budget of the study, RandER runs with their *own* training seeds
-  (``--reference_seeds``, seeds 1100+) over the same orders. The task-conflict pairs (top 6, or all
-  where fewer exist, said so) are chosen on them only (:func:`lerobot_anchors.eval.stats.select_conflict_pairs`),
-  never on the runs they score.
+* Every (condition, task order, training seed) is one ``lerobot-continual-train`` run under
+  ``--runs``/<suite>/<run tag>/<condition>/order<k>_seed<s> (the run tag names the settings that change
+  what a run trains). Default: all 6 orders of the 3-task sequence (``--orders=all``), ``--seeds=3``,
+  ``--eval_episodes=100`` per matrix entry, the competent CPU policy (docs/results/competence_fetch_goals.md).
+* **A queue that outlives the machine.** As each run finishes, its small files are copied (machine paths
+  rewritten) to ``--commit_dir``/<suite>/<run tag>/<condition>/order<k>_seed<s>/ (default
+  docs/results/runs; see ``jobs.export_run``), to be committed. A committed run is done everywhere: it is
+  never retrained, and the pages are built from the committed copies only, so ``--summarize_only`` works
+  on a fresh clone (no run folder, no dataset). ``--export_only`` copies every finished run of the study
+  that is not committed yet, then summarises.
+* **Task-conflict pairs by cross-fitting** (no reference runs): the top ``--n_pairs`` (default 2)
+  ``(old, new)`` pairs that score the runs of seed ``s`` are chosen on the baseline condition's runs
+  (RandER at the budget) of the other seeds (``--cross_fit=seed``; ``run`` leaves out only the scored
+  run, for single-seed studies). The page says k and each fold's pairs.
 * **The joint reference row** (``--continual.sampler=joint``: one policy trained on all tasks at once
   with the same total steps) is added when the installed plugin has that strategy (``--joint=auto``).
 * **Statistics**: per condition, each metric's mean with the per-task SEM (the paper's error bars:
   per-task values over all runs) and the per-run SEM; each condition against its baseline (RandER at
-  the same budget, else sequential fine-tuning) as a paired comparison over (order, seed) with a seeded
-  bootstrap (or exact permutation, ``--pair_method``) 95 % interval, read as "effect" only when the
-  interval excludes zero. Matrix entries carry Wilson intervals.
+  the same budget, else sequential fine-tuning) as a paired comparison over (order, seed) with the exact
+  sign-flip permutation test and its 95 % interval by test inversion (``--pair_method=permutation``,
+  the default; the percentile bootstrap is too narrow at these n), read as "effect" only when the
+  interval excludes zero. Matrix entries carry Wilson intervals. The forgetting forecast is validated on
+  distinct forecasts only (runs sharing the policy a forecast was made from share the forecast).
 * **Resumable, two side by side**: finished runs are never rerun, interrupted ones resume; the summary
   and page are rewritten after every finished run; a lock file per run lets two invocations (e.g. two
   studies, ``--parallel=1`` each) share a run directory without training a run twice.
@@ -48,14 +57,19 @@ import numpy as np
 
 from lerobot_anchors.eval.metrics import auc_per_task, fwt_per_task, nbt_per_task, pairwise_delta
 from lerobot_anchors.eval.stats import (
+    CROSS_FIT,
+    ForecastRecord,
     RunRecord,
     boundary_forgetting,
+    conflict_fold,
+    cross_fit_conflict_pairs,
+    distinct_forecast_points,
     paired_difference,
     per_run_sem,
     per_task_sem,
     reading,
-    select_conflict_pairs,
     spearman_interval,
+    spearman_permutation_p,
     wilson_interval,
 )
 
@@ -65,10 +79,17 @@ from jobs import (  # noqa: E402
     GPU_CAMERA_SUITE_OPTIONS,
     GPU_DATA_FLAGS,
     GPU_POLICY,
+    RUN_RECORD,
     STUDY_CPU_POLICY,
     Job,
+    absolute_paths,
+    clone_first_task,  # shared with examples/demo.py
+    export_run,
+    is_committed,
     load_run,
+    path_placeholders,
     run_jobs,
+    scrub_paths,
     tracking_off,
 )
 
@@ -105,8 +126,8 @@ SCALES = {
 DISAGREEMENT_STEPS = 4
 DISAGREEMENT_RULE = "top_share"
 FRAMES = 50  # the "fixed frame count" budget (the paper's 1000 memories, scaled to ~700-frame tasks)
-SEED0 = 1000  # scored runs: seeds 1000, 1001, ...
-REF_SEED0 = 1100  # reference RandER runs: seeds 1100, 1101, ... (never a scored seed)
+SEED0 = 1000  # runs: seeds 1000, 1001, ... (the folder says order<k>_seed<seed - SEED0>)
+N_PAIRS = 2  # task-conflict pairs per fold: the few most conflicting of a 3-task suite's 6
 METRICS = ("fwt", "nbt", "auc", "final", "conflict_nbt")
 LOWER_IS_BETTER = {"nbt", "conflict_nbt"}
 
@@ -238,45 +259,6 @@ def concentration_flags(sampler: str) -> list[str]:
     return out
 
 
-def clone_first_task(base: Path, out: Path, steps: int) -> bool:
-    """Start ``out`` from ``base``'s finished first task, as a crashed-and-resumed run would.
-
-    Exact, not an approximation: task 0 never replays (its buffer is empty whatever the sampler), every
-    task starts from an RNG reseeded with (seed, task), and the trainer's resume is tested to reproduce
-    an uninterrupted run. It saves a third of the training of every condition after the first.
-    """
-    import shutil
-
-    ckpt = base / "checkpoints" / f"{steps:06d}"
-    state_path = base / "continual" / "state.json"
-    if out.exists() or not ckpt.exists() or not state_path.exists():
-        return False
-    state = json.loads(state_path.read_text())
-    if not (state["trained"][0] and state["evaluated"][0]):
-        return False
-    n = len(state["tasks"])
-    state.update(
-        trained=[True] + [False] * (n - 1),
-        evaluated=[True] + [False] * (n - 1),
-        success=[[row[0]] + [None] * (n - 1) for row in state["success"]],
-        loss=[[row[0]] + [None] * (n - 1) for row in state["loss"]],
-        global_step=steps,
-    )
-    tmp = out.with_name(f"{out.name}.cloning-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    shutil.copytree(ckpt, tmp / "checkpoints" / ckpt.name, symlinks=True)
-    (tmp / "checkpoints" / "last").symlink_to(ckpt.name)
-    task0 = next((base / "continual" / "tasks").glob("00_*"))
-    shutil.copytree(task0, tmp / "continual" / "tasks" / task0.name)
-    (tmp / "continual" / "state.json").write_text(json.dumps(state, indent=2))
-    try:
-        tmp.rename(out)
-    except OSError:  # another invocation cloned it first
-        shutil.rmtree(tmp, ignore_errors=True)
-        return False
-    return True
-
-
 def task_orders(tasks: list[str], n: int | str) -> list[list[str]]:
     """``"all"``: every permutation (6 for 3 tasks). An int: that many, cyclic rotations first (every task
     first once), then the reversed rotations (each pair seen in both directions), then the rest."""
@@ -315,19 +297,44 @@ def ensure_dataset(
 # main
 # --------------------------------------------------------------------------------------------------------
 def parse_args(argv=None) -> argparse.Namespace:
+    """The study's options; every one has help text (``%`` in a help string must be written ``%%``)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--study", required=True, help=f"one of {', '.join(STUDIES)}")
-    p.add_argument("--suite", default="fetch_goals", choices=sorted(SUITES))
-    p.add_argument("--scale", default="cpu", choices=sorted(SCALES))
-    p.add_argument("--orders", default="all", help="'all' (every permutation) or a number of task orders")
-    p.add_argument("--seeds", type=int, default=2, help="training seeds per order (seeds 1000, 1001, ...)")
+    p.add_argument("--study", required=True, choices=list(STUDIES), help="which study (its conditions: STUDIES)")
+    p.add_argument("--suite", default="fetch_goals", choices=sorted(SUITES), help="the task suite")
     p.add_argument(
-        "--reference_seeds", type=int, default=1, help="RandER reference runs per order and budget (seeds 1100+)"
+        "--scale", default="cpu", choices=sorted(SCALES), help="cpu: the competent low-dim policy; gpu: cameras"
     )
-    p.add_argument("--n_pairs", type=int, default=6, help="task-conflict pairs to keep (the paper: 6)")
-    p.add_argument("--pair_method", default="bootstrap", choices=("bootstrap", "permutation"))
+    p.add_argument("--orders", default="all", help="'all' (every permutation) or a number of task orders")
+    p.add_argument("--seeds", type=int, default=3, help="training seeds per order (seeds 1000, 1001, ...)")
+    p.add_argument(
+        "--n_pairs",
+        type=int,
+        default=N_PAIRS,
+        help="k, the task-conflict pairs that score conflict NBT: the k most conflicting (old, new) pairs, "
+        "chosen by cross-fitting (a 3-task suite has only 6, so the paper's 'top 6' would be all of them)",
+    )
+    p.add_argument(
+        "--cross_fit",
+        default="seed",
+        choices=CROSS_FIT,
+        help="how the conflict pairs are kept independent of the runs they score: seed (the pairs for seed s "
+        "come from the baseline's runs of the other seeds) or run (leave out only the scored order and seed; "
+        "for single-seed studies)",
+    )
+    p.add_argument(
+        "--pair_method",
+        default="permutation",
+        choices=("permutation", "bootstrap"),
+        help="paired comparisons: permutation (exact sign-flip test, interval by test inversion; holds its "
+        "level at any n) or bootstrap (percentile; too narrow at small n, for comparison only)",
+    )
     p.add_argument("--joint", default="auto", choices=("auto", "on", "off"), help="the joint reference row")
-    p.add_argument("--conditioning", default="onehot", choices=("onehot", "language"))
+    p.add_argument(
+        "--conditioning",
+        default="onehot",
+        choices=("onehot", "language"),
+        help="how the policy is told the task (--env.conditioning)",
+    )
     p.add_argument(
         "--disagreement_steps",
         type=int,
@@ -340,22 +347,45 @@ def parse_args(argv=None) -> argparse.Namespace:
         default=DISAGREEMENT_RULE,
         choices=("heldout", "top_share"),
         help="--continual.miner.disagreement_threshold of every run: heldout (mu + 2 sigma, the paper's diffusion "
-        "rule) or top_share (the top 10 % of the overlap set, the paper's VLA rule)",
+        "rule) or top_share (the top 10 %% of the overlap set, the paper's VLA rule)",
     )
     p.add_argument("--steps", type=int, help="steps per task (default: the scale's)")
-    p.add_argument("--episodes", type=int, help="expert demos per task")
+    p.add_argument("--episodes", type=int, help="expert demos per task (default: the scale's)")
     p.add_argument("--eval_episodes", type=int, help="evaluation episodes per matrix entry (>= 100 advised)")
-    p.add_argument("--batch_size", type=int)
-    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--batch_size", type=int, help="training batch size (default: the scale's)")
+    p.add_argument("--lr", type=float, default=3e-4, help="--policy.optimizer_lr of every run")
     p.add_argument("--parallel", type=int, default=2, help="runs at a time (one torch thread each)")
     p.add_argument("--only", default="", help="comma-separated condition names to run (default: all)")
-    p.add_argument("--runs", type=Path, default=Path("outputs/studies"))
-    p.add_argument("--results", type=Path, default=Path("docs/results"))
-    p.add_argument("--summarize_only", action="store_true", help="collect finished runs, start nothing")
+    p.add_argument(
+        "--runs", type=Path, default=Path("outputs/studies"), help="where the runs train (<runs>/<suite>/<tag>/...)"
+    )
+    p.add_argument(
+        "--commit_dir",
+        type=Path,
+        default=Path("docs/results/runs"),
+        help="where each finished run's small files are copied, to be committed (<commit_dir>/<suite>/<tag>/"
+        "<condition>/order<k>_seed<s>/); a run there is done and is never retrained; the pages read only these",
+    )
+    p.add_argument("--results", type=Path, default=Path("docs/results"), help="where the study pages go")
+    p.add_argument(
+        "--summarize_only",
+        action="store_true",
+        help="build the pages from the committed runs only; start nothing, read no run folder or dataset",
+    )
+    p.add_argument(
+        "--export_only",
+        action="store_true",
+        help="copy every finished run of the study that is not committed yet to --commit_dir, then "
+        "summarise; start nothing, generate no dataset",
+    )
     p.add_argument("--produced_by", default="", help="for the results page: the commands that trained the runs")
     args = p.parse_args(argv)
-    if args.seeds < 1 or args.reference_seeds < 0:
-        p.error("--seeds must be >= 1 and --reference_seeds >= 0")
+    if args.seeds < 1:
+        p.error("--seeds must be >= 1")
+    if args.n_pairs < 1:
+        p.error("--n_pairs must be >= 1 (e.g. 2: the two most conflicting pairs)")
+    if args.summarize_only and args.export_only:
+        p.error("--summarize_only and --export_only: pass one (--export_only summarises too)")
     if args.eval_episodes is not None and args.eval_episodes < 1:
         p.error("--eval_episodes must be >= 1")
     if args.disagreement_steps < 0:
@@ -365,8 +395,28 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag) -> dict[tuple[str, int, int], dict]:
-    """Every run of the study: the scored conditions, the reference RandER runs, the joint row."""
+def regenerate_command(args) -> str:
+    """The command that rebuilds this study's page from the committed runs on a fresh clone: every option
+    that names the runs (their tag, conditions, orders, seeds) or the analysis, then --summarize_only."""
+    defaults = vars(parse_args(["--study", args.study]))
+    skip = {"summarize_only", "export_only", "parallel", "produced_by", "runs"}
+    parts = ["python", "benchmarks/study.py"]
+    for key, value in vars(args).items():
+        if key in skip or (key != "study" and value == defaults.get(key)) or value is None:
+            continue
+        parts.append(f"--{key}={value}")
+    return " ".join([*parts, "--summarize_only"])
+
+
+def run_subdir(tag: str, name: str, k: int, seed: int) -> Path:
+    """``<tag>/<condition>/order<k>_seed<s>``: the same under ``--runs/<suite>`` (live, unchanged from the
+    first studies) and under ``--commit_dir/<suite>`` (committed)."""
+    return Path(tag) / name.replace("@", "_at_") / f"order{k}_seed{seed - SEED0}"
+
+
+def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag, commit_root=None) -> dict[tuple[str, int, int], dict]:
+    """Every run of the study (the conditions over orders x seeds, the joint row once per seed), keyed by
+    ``(condition, order index, training seed)``; ``commit`` is where its committed copy lives."""
     common = [
         f"--dataset.repo_id=local/{args.suite}_study",
         f"--dataset.root={runs_root / data_dir_name(scale, args.conditioning)}",
@@ -387,17 +437,16 @@ def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag) -> dict[tuple
         *tracking_off(),
     ]
     orders = task_orders(tasks, args.orders)
-    budgets = sorted({budget_of(n) for n in conds} - {"none"})
-    table = all_conditions()
+    commit_root = Path(commit_root) if commit_root is not None else Path(args.commit_dir) / args.suite
     jobs: dict[tuple[str, int, int], dict] = {}
 
-    def add(name, cargs, k, order, seed, reference=False):
+    def add(name, cargs, k, order, seed):
         order_flag = f"--continual.tasks=[{','.join(desc_of[t] for t in order)}]"
-        out = runs_root / tag / name.replace("@", "_at_") / f"order{k}_seed{seed - SEED0}"
+        sub = run_subdir(tag, name, k, seed)
         sampler = sampler_of(cargs)
         job = Job(
             f"{name}-o{k}-s{seed - SEED0}",
-            out,
+            runs_root / sub,
             [*common, *cargs, *concentration_flags(sampler), order_flag, f"--seed={seed}"],
         )
         jobs[(name, k, seed)] = {
@@ -406,8 +455,9 @@ def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag) -> dict[tuple
             "sampler": sampler,
             "budget": budget_of(name),
             "order": k,
+            "order_tasks": list(order),
             "seed": seed,
-            "reference": reference,
+            "commit": commit_root / sub,
         }
 
     for k, order in enumerate(orders):
@@ -415,9 +465,6 @@ def build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag) -> dict[tuple
             for name, cargs in conds.items():
                 if sampler_of(cargs) != "joint":
                     add(name, cargs, k, order, SEED0 + s)
-        for b in budgets:
-            for s in range(args.reference_seeds):
-                add(f"random@{b}", table[f"random@{b}"], k, order, REF_SEED0 + s, reference=True)
     for name, cargs in conds.items():  # the joint row does not depend on the order: one per seed
         if sampler_of(cargs) == "joint":
             for s in range(args.seeds):
@@ -441,6 +488,98 @@ def data_dir_name(scale: dict, conditioning: str) -> str:
     return f"data_{scale['episodes']}ep" + ("" if conditioning == "onehot" else f"_{conditioning}")
 
 
+def export_finished(jobs: dict, args, tag: str, log_dir: Path, *, only: Job | None = None) -> list[str]:
+    """Copy every finished live run that has no committed copy yet (or just ``only``) to its commit folder.
+
+    Returns the names exported. A run already committed is left alone (its copy is the record), so
+    exporting twice changes nothing.
+    """
+    placeholders = path_placeholders(runs=Path(args.runs).resolve())
+    done = []
+    for meta in jobs.values():
+        job = meta["job"]
+        if (only is not None and job is not only) or is_committed(meta["commit"]) or not job.is_complete():
+            continue
+        record = {
+            "study_runner": "benchmarks/study.py",
+            "suite": args.suite,
+            "tag": tag,
+            "condition": meta["condition"],
+            "sampler": meta["sampler"],
+            "budget": meta["budget"],
+            "order": meta["order"],
+            "order_tasks": meta["order_tasks"],
+            "seed": meta["seed"],
+            "job": job.name,
+            "run_dir": str(job.out_dir),
+        }
+        command = ["lerobot-continual-train", *job.args, f"--output_dir={job.out_dir}"]
+        info = export_run(
+            job.out_dir, meta["commit"], command=command, placeholders=placeholders, record=record,
+            log=log_dir / f"{job.name}.log",
+        )  # fmt: skip
+        print(f"[study] {job.name}: committed copy written ({info['total_bytes'] / 1e3:.0f} kB)", flush=True)
+        done.append(job.name)
+    return done
+
+
+def make_prepare(jobs: dict, steps: int, log_dir: Path | None = None):
+    """``prepare(job)`` for :func:`jobs.run_jobs`, and the set it records failed runs in.
+
+    A run whose first task another run of the same (order, seed) has trained starts from a copy of it
+    (:func:`clone_first_task`): from the designated base (sequential fine-tuning where the study has it)
+    or any other run of that (order, seed) whose live folder holds the finished task-0 checkpoint. While
+    the base is still to be trained here, the run waits. Where the base exists only as a committed copy
+    (trained on another machine: no checkpoint here), or failed, the clone is impossible and the run
+    trains task 0 itself; that is said in the study's output and in the run's log.
+    """
+    peers: dict[tuple[int, int], list[dict]] = {}
+    for key in sorted(jobs, key=lambda k: (k[0] != "none",)):  # sequential fine-tuning first: the base
+        meta = jobs[key]
+        if meta["sampler"] != "joint":
+            peers.setdefault((meta["order"], meta["seed"]), []).append(meta)
+    group_of = {
+        meta["job"].name: peers[(meta["order"], meta["seed"])] for meta in jobs.values() if meta["sampler"] != "joint"
+    }
+    failed: set[str] = set()
+
+    def say(job: Job, text: str) -> None:
+        print(f"[study] {job.name}: {text}", flush=True)
+        if log_dir is not None:
+            log_dir.mkdir(parents=True, exist_ok=True)
+            with open(log_dir / f"{job.name}.log", "a") as f:
+                f.write(f"[study] {text}\n")
+
+    def prepare(job: Job) -> bool:
+        group = group_of.get(job.name)
+        if not group or job.out_dir.exists():
+            return True
+        base = group[0]
+        if base["job"] is job:
+            return True
+        for meta in group:
+            if meta["job"] is not job and clone_first_task(meta["job"].out_dir, job.out_dir, steps):
+                say(job, f"starts from {meta['job'].name}'s task 0")
+                return True
+        bjob = base["job"]
+        if bjob.name in failed:
+            say(job, f"trains task 0 itself: {bjob.name}, whose task 0 it would copy, failed")
+            return True
+        if is_committed(base["commit"]) and not bjob.out_dir.exists():
+            say(
+                job,
+                f"trains task 0 itself: {bjob.name} is committed but its run folder (with the task-0 checkpoint) is "
+                "not on this machine, so its task 0 cannot be copied",
+            )
+            return True
+        if bjob.is_complete():
+            say(job, f"trains task 0 itself: {bjob.name} is finished but has no task-0 checkpoint to copy")
+            return True
+        return False  # the base trains task 0 here first
+
+    return prepare, failed
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     scale = dict(SCALES[args.scale])
@@ -453,10 +592,11 @@ def main(argv=None) -> int:
     tasks = SUITES[args.suite]
     runs_root = (args.runs / args.suite).resolve()
     data_root = runs_root / data_dir_name(scale, args.conditioning)
-    descriptions = ensure_dataset(
-        args.suite, tasks, scale["episodes"], data_root, args.conditioning, generate=not args.summarize_only
-    )
-    desc_of = dict(zip(tasks, descriptions))
+    if args.summarize_only or args.export_only:
+        # nothing is trained: the runs' flags are not used, so no dataset (nor its task descriptions)
+        desc_of = {t: t for t in tasks}
+    else:
+        desc_of = dict(zip(tasks, ensure_dataset(args.suite, tasks, scale["episodes"], data_root, args.conditioning)))
     tag = run_tag(args, scale)
     jobs = build_jobs(args, scale, tasks, desc_of, conds, runs_root, tag)
     log_dir = runs_root / tag / "logs"
@@ -464,48 +604,38 @@ def main(argv=None) -> int:
     t0 = time.time()
 
     def summarize() -> dict:
-        return write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, time.time() - t0)
+        return write_summary(args, scale, conds, notes, jobs, argv_list, time.time() - t0)
 
-    if not args.summarize_only:
-        # A run whose first task another run of the same (order, seed) has trained starts from it.
-        bases: dict[tuple[int, int], Job] = {}
-        for key in sorted(jobs, key=lambda k: (k[0] != "none",)):
-            meta = jobs[key]
-            if meta["sampler"] != "joint":
-                bases.setdefault((meta["order"], meta["seed"]), meta["job"])
-        failed: set[str] = set()
-        base_of = {
-            meta["job"].name: bases[(meta["order"], meta["seed"])]
-            for meta in jobs.values()
-            if meta["sampler"] != "joint"
-        }
-
-        def prepare(job: Job) -> bool:
-            base = base_of.get(job.name)
-            if base is None or base is job or job.out_dir.exists():
-                return True
-            if base.is_complete() or base.name in failed:
-                if clone_first_task(base.out_dir, job.out_dir, scale["steps"]):
-                    print(f"[study] {job.name}: starts from {base.name}'s task 0", flush=True)
-                return True
-            ckpt = base.out_dir / "checkpoints" / f"{scale['steps']:06d}"
-            if ckpt.exists() and clone_first_task(base.out_dir, job.out_dir, scale["steps"]):
-                print(f"[study] {job.name}: starts from {base.name}'s task 0", flush=True)
-                return True
-            return False
+    if args.export_only:
+        names = export_finished(jobs, args, tag, log_dir)
+        print(f"[study] exported {len(names)} finished runs to {args.commit_dir}", flush=True)
+    elif not args.summarize_only:
+        export_finished(jobs, args, tag, log_dir)  # runs finished before a restart: committed first
+        prepare, failed = make_prepare(jobs, scale["steps"], log_dir)
+        meta_of = {m["job"].name: m for m in jobs.values()}
 
         def on_finish(job: Job, code: int) -> None:
             if code:
                 failed.add(job.name)
+            elif job.is_complete():
+                export_finished(jobs, args, tag, log_dir, only=job)
             summarize()
 
-        queue = sorted(jobs.values(), key=lambda m: (m["order"], m["seed"] >= REF_SEED0, m["seed"]))
+        committed = [m["job"].name for m in jobs.values() if is_committed(m["commit"])]
+        if committed:
+            print(f"[study] {len(committed)} of {len(jobs)} runs are committed: done, not retrained", flush=True)
+        queue = sorted(
+            (m for m in jobs.values() if m["job"].name not in committed), key=lambda m: (m["order"], m["seed"])
+        )
+        print(f"[study] queue: {len(queue)} runs left", flush=True)
         codes = run_jobs(
             [m["job"] for m in queue], parallel=args.parallel, log_dir=log_dir, prepare=prepare, on_finish=on_finish
         )
         bad = {k: v for k, v in codes.items() if v}
         if bad:
             print(f"[study] failed runs: {bad}", file=sys.stderr)
+        left = [n for n in meta_of if not is_committed(meta_of[n]["commit"])]
+        print(f"[study] {len(jobs) - len(left)} of {len(jobs)} runs committed; {len(left)} left", flush=True)
     summary = summarize()
     print(format_summary(summary))
     return 0
@@ -520,12 +650,13 @@ def _finite_mean(x) -> float:
     return float(a.mean()) if a.size else float("nan")
 
 
-def run_values(r: dict, pairs: list[tuple[str, str]] | None) -> tuple[dict[str, float], dict[str, list[float]]]:
-    """One run's scalar metrics and per-task values (joint runs: only ``final``)."""
+def run_values(r: dict) -> tuple[dict[str, float], dict[str, list[float]]]:
+    """One run's scalar metrics and per-task values (joint runs: only ``final``); conflict NBT is added by
+    :func:`conflict_values`, because its pairs depend on the fold the run is scored in."""
     final = list(r["final"])
     if r["joint"]:
         return {"final": _finite_mean(final)}, {"final": final}
-    c, order = r["c"], r["tasks"]
+    c = r["c"]
     per = {
         "fwt": fwt_per_task(c).tolist(),
         "nbt": nbt_per_task(c).tolist(),
@@ -533,12 +664,6 @@ def run_values(r: dict, pairs: list[tuple[str, str]] | None) -> tuple[dict[str, 
         "final": final,
     }
     scal = {k: _finite_mean(v) for k, v in per.items()}
-    if pairs:
-        delta = pairwise_delta(c)
-        pos = {t: i for i, t in enumerate(order)}
-        ds = [float(delta[pos[a], pos[b]]) for a, b in pairs if a in pos and b in pos and pos[a] < pos[b]]
-        per["conflict_nbt"] = ds
-        scal["conflict_nbt"] = _finite_mean(ds)
     for key in ("anchor_concentration", "anchor_concentration_independent"):
         v = r["metrics"].get(key)
         if v is not None:
@@ -547,12 +672,21 @@ def run_values(r: dict, pairs: list[tuple[str, str]] | None) -> tuple[dict[str, 
     return scal, per
 
 
-def forecast_points(out_dir: Path, c: np.ndarray, tasks: list[str]) -> list[tuple[float, float, str]]:
-    """(forecast, measured Delta, label) for every old task at every boundary of one run that has a
-    forecast in its mining report; measured = c[i, n-1] - c[i, n] (the paper's Delta_{i,n})."""
-    pts = []
+def conflict_values(r: dict, pairs: list[tuple[str, str]] | None) -> list[float]:
+    """The run's Delta on each conflict pair that occurs in its order (old task trained before new)."""
+    if r["joint"] or not pairs:
+        return []
+    delta = pairwise_delta(r["c"])
+    pos = {t: i for i, t in enumerate(r["tasks"])}
+    return [float(delta[pos[a], pos[b]]) for a, b in pairs if a in pos and b in pos and pos[a] < pos[b]]
+
+
+def forecast_records(run_dir: Path, meta: dict, c: np.ndarray, tasks: list[str]) -> list[ForecastRecord]:
+    """The forecast of every boundary of one run that has one in its mining report, with the forgetting
+    measured there (Delta_{i,n} = c[i, n-1] - c[i, n], the paper's task-task interaction)."""
+    out = []
     for n in range(1, len(tasks)):
-        found = sorted((out_dir / "continual" / "tasks").glob(f"{n:02d}_*/mining_report.json"))
+        found = sorted((run_dir / "continual" / "tasks").glob(f"{n:02d}_*/mining_report.json"))
         if not found:
             continue
         try:
@@ -560,11 +694,14 @@ def forecast_points(out_dir: Path, c: np.ndarray, tasks: list[str]) -> list[tupl
         except (OSError, ValueError):
             continue
         measured = boundary_forgetting(c, n)
-        for item in fc.get("per_task", []):
-            i = item.get("task_index")
-            if i is not None and i in measured and item.get("forecast") is not None:
-                pts.append((float(item["forecast"]), measured[i], f"{tasks[i]} <- {tasks[n]}"))
-    return pts
+        forecast = {
+            int(item["task_index"]): float(item["forecast"])
+            for item in fc.get("per_task", [])
+            if item.get("task_index") is not None and item.get("forecast") is not None
+        }
+        if forecast:
+            out.append(ForecastRecord(meta["condition"], meta["order"], meta["seed"], n, list(tasks), forecast, measured))
+    return out
 
 
 def baseline_of(name: str, conds: dict) -> str | None:
@@ -577,6 +714,20 @@ def baseline_of(name: str, conds: dict) -> str | None:
     if name != "none" and "none" in conds:
         return "none"
     return None
+
+
+def conflict_selection(name: str, conds: dict) -> str | None:
+    """The condition whose runs choose the conflict pairs that score ``name``: RandER at its budget (the
+    paper's base ER); for sequential fine-tuning, the study's only RandER condition, else itself."""
+    if name.startswith("joint"):
+        return None
+    b = budget_of(name)
+    if b != "none":
+        if f"random@{b}" in conds:
+            return f"random@{b}"
+        return "none" if "none" in conds else None
+    rander = [n for n in conds if n.startswith("random@")]
+    return rander[0] if len(rander) == 1 else name
 
 
 def extra_comparisons(study: str, conds: dict) -> list[tuple[str, str]]:
@@ -592,39 +743,63 @@ def extra_comparisons(study: str, conds: dict) -> list[tuple[str, str]]:
     return out
 
 
-def write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, wall) -> dict:
+def load_committed(jobs: dict) -> dict[tuple[str, int, int], dict]:
+    """Every run of the study that has a committed copy, read from that copy only (never the live run)."""
     results = {}
     for key, meta in jobs.items():
-        r = load_run(meta["job"].out_dir)
+        r = load_run(meta["commit"]) if (meta["commit"] / RUN_RECORD).is_file() else None
         if r is not None:
+            try:
+                r["record"] = json.loads((meta["commit"] / RUN_RECORD).read_text())
+            except (OSError, ValueError):
+                r["record"] = {}
             results[key] = r
-    refs = [
-        RunRecord(m["condition"], m["sampler"], m["budget"], m["order"], m["seed"], results[k]["tasks"], results[k]["c"])
-        for k, m in jobs.items()
-        if m["reference"] and k in results
-    ]
-    scored = [
-        RunRecord(m["condition"], m["sampler"], m["budget"], m["order"], m["seed"], [], None)
-        for k, m in jobs.items()
-        if not m["reference"]
-    ]
-    pair_sets = select_conflict_pairs(refs, scored, n=args.n_pairs) if refs else {}
-    budgets = sorted({budget_of(n) for n in conds} - {"none"})
+    return results
 
-    def pairs_for(name: str):
-        b = budget_of(name)
-        if b == "none" and len(budgets) == 1:
-            b = budgets[0]
-        return pair_sets[b].pairs if b in pair_sets else None
+
+def write_summary(args, scale, conds, notes, jobs, argv_list, wall) -> dict:
+    """summary.json, the plots and README.md of the study, from the committed runs only."""
+    results = load_committed(jobs)
+    n_pairs, by = args.n_pairs, args.cross_fit
+
+    # conflict pairs: for each selection condition, one set per fold, chosen on the other folds' runs
+    selection_of = {name: conflict_selection(name, conds) for name in conds}
+    pair_sets: dict[str, dict] = {}
+    for sel in sorted({v for v in selection_of.values() if v}):
+        sel_runs = [
+            RunRecord(m["condition"], m["sampler"], m["budget"], m["order"], m["seed"], results[k]["tasks"], results[k]["c"])
+            for k, m in jobs.items()
+            if m["condition"] == sel and k in results and not results[k]["joint"]
+        ]
+        folds = {conflict_fold(m["order"], m["seed"], by) for m in jobs.values() if m["sampler"] != "joint"}
+        pair_sets[sel] = cross_fit_conflict_pairs(sel_runs, folds, n=n_pairs, by=by) if sel_runs else {}
+
+    def pairs_for(sel: str | None, order: int, seed: int) -> list[tuple[str, str]] | None:
+        if not sel or sel not in pair_sets:
+            return None
+        cp = pair_sets[sel].get(conflict_fold(order, seed, by))
+        return cp.pairs if cp is not None else None
+
+    def conflict_by_key(name: str, sel: str | None) -> dict[tuple[int, int], float]:
+        out = {}
+        for k, r in results.items():
+            if k[0] == name and not r["joint"]:
+                ds = conflict_values(r, pairs_for(sel, k[1], k[2]))
+                if ds:
+                    out[(k[1], k[2])] = _finite_mean(ds)
+        return out
 
     cond_out: dict = {}
     values: dict[str, dict[str, dict]] = {}  # condition -> metric -> {(order, seed): value}
     for name in conds:
-        keys = sorted(k for k in results if k[0] == name and not jobs[k]["reference"])
+        keys = sorted(k for k in results if k[0] == name)
         scal_by, per_by, runs = {}, {}, []
         for k in keys:
             r = results[k]
-            scal, per = run_values(r, pairs_for(name))
+            scal, per = run_values(r)
+            ds = conflict_values(r, pairs_for(selection_of[name], k[1], k[2]))
+            if ds:
+                per["conflict_nbt"], scal["conflict_nbt"] = ds, _finite_mean(ds)
             pk = (k[1], k[2])
             for m, v in scal.items():
                 scal_by.setdefault(m, {})[pk] = v
@@ -637,19 +812,23 @@ def write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, wall) -> 
                     "order": k[1],
                     "seed": k[2],
                     "tasks": r["tasks"],
+                    "committed": str(jobs[k]["commit"]),
                     "success_matrix": [[None if v != v else v for v in row] for row in mat],
                     "wilson_95": [
                         [None if v != v else [round(x, 4) for x in _wilson(v, n_ep)] for v in row] for row in mat
                     ],
                     "joint": r["joint"],
-                    "wall_s": _run_wall(log_dir / f"{jobs[k]['job'].name}.log"),
+                    "wall_s": r["record"].get("wall_s"),
+                    "conflict_pairs": [list(p) for p in (pairs_for(selection_of[name], k[1], k[2]) or [])],
                     **{m: (None if v != v else v) for m, v in scal.items()},
                 }
             )
         values[name] = scal_by
         cond_out[name] = {
             "n_runs": len(keys),
+            "n_runs_planned": sum(1 for k in jobs if k[0] == name),
             "budget": budget_of(name),
+            "conflict_pairs_from": selection_of[name],
             "metrics": {
                 m: {
                     "per_run": per_run_sem(list(scal_by[m].values())).as_dict(),
@@ -664,23 +843,37 @@ def write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, wall) -> 
     pairs_to_do = [(a, b) for a, b in pairs_to_do if b] + extra_comparisons(args.study, conds)
     for a, b in pairs_to_do:
         for m in METRICS + ("anchor_concentration_independent",):
-            va, vb = values.get(a, {}).get(m), values.get(b, {}).get(m)
+            if m == "conflict_nbt":  # both sides scored on the same pairs: those of b's selection
+                va, vb = conflict_by_key(a, selection_of[b]), conflict_by_key(b, selection_of[b])
+            else:
+                va, vb = values.get(a, {}).get(m), values.get(b, {}).get(m)
             if not va or not vb:
                 continue
             cmp = paired_difference(va, vb, method=args.pair_method, seed=0)
             if not cmp.keys:
                 continue
             comparisons.append({"a": a, "b": b, "metric": m, **cmp.as_dict()})
-    # the forgetting forecast against the forgetting measured at the same boundary, every scored run
-    fpts = []
+    # the forgetting forecast against the forgetting measured at the same boundary: one point per
+    # distinct forecast (runs that share the policy a forecast was made from share the forecast)
+    records = []
     for k, r in results.items():
-        if not jobs[k]["reference"] and not r["joint"]:
-            fpts += forecast_points(jobs[k]["job"].out_dir, r["c"], r["tasks"])
+        if not r["joint"]:
+            records += forecast_records(jobs[k]["commit"], jobs[k], r["c"], r["tasks"])
+    points = distinct_forecast_points(records)
     forecast = None
-    if fpts:
-        iv = spearman_interval([p[0] for p in fpts], [p[1] for p in fpts], seed=0)
-        forecast = {"spearman": iv.as_dict(), "reading": reading(iv), "n_points": len(fpts), "target": 0.6}
-    refs_out = {b: ps.as_dict() for b, ps in pair_sets.items()}
+    if points:
+        xs, ys = [p["forecast"] for p in points], [p["measured"] for p in points]
+        iv = spearman_interval(xs, ys, seed=0)
+        forecast = {
+            "spearman": iv.as_dict(),
+            "permutation_p": spearman_permutation_p(xs, ys, seed=0),
+            "reading": reading(iv),
+            "n_points": len(points),
+            "n_run_points": sum(len(r.forecast) for r in records),
+            "target": 0.6,
+            "points": points,
+        }
+    placeholders = path_placeholders(runs=Path(args.runs).resolve())
     summary = {
         "study": args.study,
         "suite": args.suite,
@@ -690,29 +883,41 @@ def write_summary(args, scale, conds, notes, jobs, log_dir, argv_list, wall) -> 
         | {
             "orders": [o for o in task_orders(SUITES[args.suite], args.orders)],
             "seeds": [SEED0 + s for s in range(args.seeds)],
-            "reference_seeds": [REF_SEED0 + s for s in range(args.reference_seeds)],
             "pair_method": args.pair_method,
+            "n_pairs": n_pairs,
+            "cross_fit": by,
             "disagreement_steps": args.disagreement_steps,
             "disagreement_rule": args.disagreement_rule,
+            "run_tag": run_tag(args, scale),
+            "commit_dir": str(Path(args.commit_dir) / args.suite / run_tag(args, scale)),
         },
         "policy_flags": scale["policy"],
         "notes": notes,
         "fwt_reached": cond_out.get("none", {}).get("metrics", {}).get("fwt", {}).get("per_run"),
-        "conflict_pairs": refs_out,
-        "reference_runs": sum(1 for k in results if jobs[k]["reference"]),
+        "conflict_pairs": {
+            sel: {"k": n_pairs, "cross_fit": by, "folds": [cp.as_dict() for cp in sets.values()]}
+            for sel, sets in pair_sets.items()
+        },
+        "runs_committed": len(results),
+        "runs_planned": len(jobs),
         "conditions": cond_out,
         "comparisons": comparisons,
         "forecast_validation": forecast,
         "command": " ".join(["python", "benchmarks/study.py"] + [a for a in argv_list if not a.startswith("--produced_by")]),
+        "regenerate": regenerate_command(args),
         "produced_by": args.produced_by,
         "machine": f"{_cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, "
         + ("GPU" if args.scale == "gpu" else "no GPU"),
         "wall_s_this_invocation": wall,
     }
+    summary = scrub_paths(json.loads(json.dumps(summary, default=str)), placeholders)
+    left = absolute_paths(summary)
+    if left:  # scrub_paths leaves none; a page must never carry one
+        raise RuntimeError(f"summary still names machine paths: {left[:3]}")
     out_dir = args.results / f"{args.study}_{args.suite}"
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = out_dir / f".summary.json.{os.getpid()}"
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    tmp.write_text(json.dumps(summary, indent=2))
     tmp.replace(out_dir / "summary.json")
     try:
         write_plots(summary, out_dir)
@@ -905,21 +1110,6 @@ def _cpu_model() -> str:
     return platform.processor() or "unknown CPU"
 
 
-def _run_wall(log: Path | None) -> float | None:
-    """Seconds between the first and last LeRobot log line of a run's (last) invocation."""
-    import datetime as dt
-    import re
-
-    if log is None or not log.exists():
-        return None
-    text = log.read_text(errors="replace").split("\n$ ")[-1]
-    stamps = re.findall(r"^INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d)", text, flags=re.M)
-    if len(stamps) < 2:
-        return None
-    t = [dt.datetime.strptime(x, "%Y-%m-%d %H:%M:%S") for x in (stamps[0], stamps[-1])]
-    return (t[1] - t[0]).total_seconds()
-
-
 # --------------------------------------------------------------------------------------------------------
 # page
 # --------------------------------------------------------------------------------------------------------
@@ -951,11 +1141,13 @@ def format_markdown(summary: dict) -> str:
         f"# {summary['study']} on {summary['suite']} ({summary['scale']} scale, {summary['conditioning']} conditioning)",
         "",
         f"Command: `{summary['command']}`  ",
+        *([f"Rebuild this page from the committed runs (a fresh clone is enough): `{summary['regenerate']}`  "]
+          if summary.get("regenerate") else []),
         *([f"Runs trained by: {summary['produced_by']}  "] if summary.get("produced_by") else []),
         f"Machine: {summary['machine']}; one torch thread per run.  ",
         f"Settings: {st['steps']} steps/task, {st['episodes']} demos/task, batch {st['batch_size']}, "
         f"**{st['eval_episodes']} evaluation episodes per matrix entry**, {len(st['orders'])} task orders, "
-        f"seeds {st['seeds']}; reference RandER seeds {st['reference_seeds']}; step 2 over "
+        f"seeds {st['seeds']}; step 2 over "
         + ("the whole action chunk" if not st.get("disagreement_steps") else f"{st['disagreement_steps']} chunk steps")
         + f" with the {st.get('disagreement_rule', 'heldout')} rule; policy flags "
         f"`{' '.join(summary['policy_flags'])}`.  ",
@@ -964,22 +1156,34 @@ def format_markdown(summary: dict) -> str:
         + "  ",
         *(f"Note: {n}  " for n in summary["notes"]),
         "",
-        "## Task-conflict pairs (chosen on the reference runs only)",
+        f"Runs: {summary['runs_committed']} of {summary['runs_planned']} committed under "
+        f"`{st['commit_dir']}/` (this page reads only those).  ",
+        "",
+        f"## Task-conflict pairs (k = {st['n_pairs']}, cross-fitted by {st['cross_fit']})",
+        "",
+        f"Conflict NBT is the mean Δ(i, j) = c[i, j−1] − c[i, j] over the k = {st['n_pairs']} most conflicting "
+        "(old ← new) task pairs that occur in a run's order. The pairs that score the runs of "
+        + ("seed s are chosen on the baseline's runs of the other seeds"
+           if st["cross_fit"] == "seed" else "one (order, seed) are chosen on the baseline's other runs")
+        + " (mean Δ over the runs where the pair occurs), so no run is scored on pairs chosen on itself; a "
+        "comparison scores both sides on the baseline's pairs.",
         "",
     ]
-    if not summary["conflict_pairs"]:
-        lines.append("No reference run has finished: no conflict pairs, no conflict NBT yet.")
-    for b, cp in summary["conflict_pairs"].items():
-        flag = (
-            f" (only {cp['n_available']} pairs exist: all used, fewer than the paper's {cp['n_requested']})"
-            if cp["fewer_than_requested"]
-            else ""
-        )
-        pairs = ", ".join(
-            f"{a} ← {n} ({d:.2f})" if d is not None else f"{a} ← {n}"
-            for (a, n), d in zip(cp["pairs"], cp["reference_mean_delta"])
-        )
-        lines.append(f"* budget {b}: {pairs}{flag}; from {len(cp['reference_runs'])} reference runs")
+    if not any(cp["folds"] for cp in summary["conflict_pairs"].values()):
+        lines.append("No baseline run is committed yet: no conflict pairs, no conflict NBT.")
+    for sel, cp in summary["conflict_pairs"].items():
+        for fold in cp["folds"]:
+            if not fold["pairs"]:
+                lines.append(f"* chosen on {sel}, fold {fold['fold']}: no other run to choose on (no conflict NBT)")
+                continue
+            pairs = ", ".join(
+                f"{a} ← {n} ({_num(d):.2f})" if d is not None else f"{a} ← {n}"
+                for (a, n), d in zip(fold["pairs"], fold["selection_mean_delta"])
+            )
+            lines.append(
+                f"* chosen on {sel}, for fold {fold['fold']}: {pairs}; from {len(fold['selection_runs'])} runs "
+                f"of {fold['n_available']} possible pairs"
+            )
     lines += [
         "",
         "## Results",
@@ -1007,13 +1211,18 @@ def format_markdown(summary: dict) -> str:
         "## Paired comparisons",
         "",
         f"a − b over runs with the same order and seed; 95 % {st['pair_method']} interval on the mean paired "
-        "difference. \"effect\" only where the interval excludes zero.",
+        "difference"
+        + (" (exact sign-flip permutation test over all 2^n sign vectors, or a seeded sample of them above "
+           "n = 20, inverted into an interval; p: the test at 0; with n ≤ 5 pairs no p is below 0.05 and the "
+           "interval is unbounded)" if st["pair_method"] == "permutation" else "")
+        + ". \"effect\" only where the interval excludes zero.",
         "",
-        "| metric | a | b | pairs | a − b [95 % interval] | reading |",
-        "|---|---|---|---|---|---|",
+        "| metric | a | b | pairs | a − b [95 % interval] | p | reading |",
+        "|---|---|---|---|---|---|---|",
     ]
     for c in summary["comparisons"]:
-        lines.append(f"| {c['metric']} | {c['a']} | {c['b']} | {c['n']} | {_iv(c)} | {c['reading']} |")
+        pv = "–" if c.get("p_value") is None else f"{_num(c['p_value']):.3f}"
+        lines.append(f"| {c['metric']} | {c['a']} | {c['b']} | {c['n']} | {_iv(c)} | {pv} | {c['reading']} |")
     if summary["comparisons"]:
         lines += ["", "![paired](paired.png)"]
     fv = summary.get("forecast_validation")
@@ -1022,8 +1231,11 @@ def format_markdown(summary: dict) -> str:
         sp = fv["spearman"]
         lines.append(
             f"Spearman between the mining reports' forecast and the measured Δ(i, n) = c[i, n−1] − c[i, n], "
-            f"over {fv['n_points']} (old task, boundary) points of all scored runs: ρ = {_num(sp['estimate']):.2f} "
-            f"[{_num(sp['low']):.2f}, {_num(sp['high']):.2f}] (95 % bootstrap); aim ≥ {fv['target']}."
+            f"over n = {fv['n_points']} distinct forecasts (of {fv['n_run_points']} run points: runs that share "
+            "the policy a forecast was made from, e.g. every condition at boundary 1 of one order and seed, "
+            "share one forecast, counted once with the mean of their measured Δ): "
+            f"ρ = {_num(sp['estimate']):.2f} [{_num(sp['low']):.2f}, {_num(sp['high']):.2f}] (95 % bootstrap), "
+            f"permutation p = {_num(fv['permutation_p']):.3f}; aim ≥ {fv['target']}."
         )
     else:
         lines.append("No scored run has a forecast in its mining reports.")
@@ -1046,8 +1258,13 @@ def format_markdown(summary: dict) -> str:
 
 
 def format_summary(summary: dict) -> str:
-    lines = [f"{summary['study']} on {summary['suite']} ({summary['scale']}); conflict pairs: "
-             f"{ {b: cp['pairs'] for b, cp in summary['conflict_pairs'].items()} }"]
+    lines = [
+        f"{summary['study']} on {summary['suite']} ({summary['scale']}): {summary['runs_committed']} of "
+        f"{summary['runs_planned']} runs committed; conflict pairs (k = {summary['settings']['n_pairs']}): "
+        + "; ".join(
+            f"{sel} fold {f['fold']}: {f['pairs']}" for sel, cp in summary["conflict_pairs"].items() for f in cp["folds"]
+        )
+    ]
     for name, s in summary["conditions"].items():
         m = s["metrics"]
         cells = " ".join(

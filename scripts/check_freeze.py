@@ -11,6 +11,12 @@ stock LeRobot environment, then
 * ``check_freeze.py compare BEFORE AFTER``: after the real install, fails when a package of ``BEFORE`` is
   missing from ``AFTER`` or has another version.
 
+``scripts/check_install.sh`` runs ``compare`` on stock recipes that lack the LeRobot extras ``lerobot-train``
+itself needs (a bare ``pip install lerobot``): ``--allowed REPORT`` is the ``pip install --dry-run --report``
+of those extras alone (``lerobot[dataset,training]==VERSION``) in the stock environment, and a change that
+report plans on its own (same package, same new version) is allowed and listed apart; ``--summary FILE``
+writes the counts as JSON for the script's table.
+
 Standard library only (it runs with the venv's python before anything else is installed).
 """
 
@@ -71,35 +77,93 @@ def compare(before: dict[str, str], after: dict[str, str]) -> list[str]:
     return problems
 
 
-def dry_run_problems(before: dict[str, str], report: dict) -> list[str]:
-    """Packages of ``before`` that a ``pip install --dry-run --report`` would install again."""
-    problems = []
+def planned(report: dict) -> dict[str, str]:
+    """{normalised name: version} of everything a ``pip install --dry-run --report`` would install."""
+    out = {}
     for item in report.get("install", []):
         meta = item.get("metadata", {})
         name = normalize(meta.get("name", ""))
-        if name in before and name not in IGNORED:
-            problems.append(f"would change: {name} {before[name]} -> {meta.get('version')}")
-    return problems
+        if name:
+            out[name] = str(meta.get("version"))
+    return out
+
+
+def dry_run_problems(before: dict[str, str], report: dict) -> list[str]:
+    """Packages of ``before`` that a ``pip install --dry-run --report`` would install again."""
+    return [
+        f"would change: {name} {before[name]} -> {version}"
+        for name, version in planned(report).items()
+        if name in before and name not in IGNORED
+    ]
+
+
+def split_allowed(
+    before: dict[str, str], after: dict[str, str], allowed_report: dict | None
+) -> tuple[list[str], list[str]]:
+    """(problems, allowed): the changes to ``before``, and those that ``allowed_report`` plans by itself.
+
+    A change is allowed only when the allowed install (the LeRobot extras ``lerobot-train`` needs, measured
+    alone in the same stock environment) would make exactly that change: the same package to the same
+    version. Anything else, removals included, is a problem.
+    """
+    problems = compare(before, after)
+    if not allowed_report:
+        return problems, []
+    plan = planned(allowed_report)
+    allowed, rest = [], []
+    for name, was in sorted(before.items()):
+        now = after.get(name)
+        if name in IGNORED or now is None or now == was:
+            continue
+        if plan.get(name) == now:
+            allowed.append(f"changed by the LeRobot extra alone: {name} {was} -> {now}")
+        else:
+            extra = f" (the LeRobot extra alone plans {plan[name]})" if name in plan else ""
+            rest.append(f"changed: {name} {was} -> {now}{extra}")
+    removed = [p for p in problems if p.startswith("removed:")]
+    return removed + rest, allowed
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = parser.add_subparsers(dest="cmd", required=True)
     c = sub.add_parser("compare", help="pip freeze before vs after the plugin install")
-    c.add_argument("before", type=Path)
-    c.add_argument("after", type=Path)
+    c.add_argument("before", type=Path, help="pip freeze of the stock environment")
+    c.add_argument("after", type=Path, help="pip freeze after installing the plugin")
+    c.add_argument(
+        "--allowed",
+        type=Path,
+        default=None,
+        help="pip install --dry-run --report JSON of the LeRobot extras lerobot-train needs, alone in the stock "
+        "environment: the changes it plans by itself are allowed (listed apart)",
+    )
+    c.add_argument("--summary", type=Path, default=None, help="write the counts (before, added, changed, allowed) as JSON")
     d = sub.add_parser("dry-run", help="pip freeze before vs a `pip install --dry-run --report` JSON")
-    d.add_argument("before", type=Path)
-    d.add_argument("report", type=Path)
+    d.add_argument("before", type=Path, help="pip freeze of the stock environment")
+    d.add_argument("report", type=Path, help="pip install --dry-run --report JSON of the plugin wheel")
     args = parser.parse_args(argv)
 
     before = parse_freeze(args.before.read_text())
     if not before:
         print(f"[check_freeze] ERROR: {args.before} lists no packages", file=sys.stderr)
         return 2
+    allowed: list[str] = []
     if args.cmd == "compare":
-        problems = compare(before, parse_freeze(args.after.read_text()))
+        after = parse_freeze(args.after.read_text())
+        report = json.loads(args.allowed.read_text()) if args.allowed else None
+        problems, allowed = split_allowed(before, after, report)
         what = "installing the plugin changed the existing environment"
+        if args.summary:
+            summary = {
+                "before": len(before),
+                "after": len(after),
+                "added": sorted(set(after) - set(before) - IGNORED),
+                "changed": problems,
+                "allowed": allowed,
+            }
+            args.summary.write_text(json.dumps(summary, indent=1) + "\n")
+        for a in allowed:
+            print(f"[check_freeze] allowed: {a}")
     else:
         problems = dry_run_problems(before, json.loads(args.report.read_text()))
         what = "installing the plugin would change the existing environment"
@@ -108,6 +172,12 @@ def main(argv: list[str] | None = None) -> int:
         for p in problems:
             print(f"  {p}", file=sys.stderr)
         return 1
+    if allowed:
+        print(
+            f"[check_freeze] ok: of the {len(before)} installed packages only {len(allowed)} changed, each as the "
+            f"LeRobot extra lerobot-train needs changes it on its own ({args.cmd})"
+        )
+        return 0
     print(f"[check_freeze] ok: none of the {len(before)} installed packages changed ({args.cmd})")
     return 0
 

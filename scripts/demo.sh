@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# Set up the environment (if needed) and run the main job: RandER vs AnchorER on a fetch_goals sequence,
-# on the newest supported LeRobot. Extra arguments go to examples/demo.py (e.g. --quick for a 2-minute
-# smoke run, --out DIR); --lerobot=VERSION picks another supported LeRobot.
+# Set up the environment (if needed) and run the main job on the newest supported LeRobot: one fetch_goals
+# sequence trained three ways side by side (sequential fine-tuning, RandER, AnchorER; docs/demo.md).
+# Extra arguments go to examples/demo.py (e.g. --quick for a smoke run of the same code path, --out DIR);
+# --lerobot=VERSION picks another supported LeRobot.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 # shellcheck source=lerobot_versions.sh

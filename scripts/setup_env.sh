@@ -28,26 +28,8 @@ for v in "${SUPPORTED_LEROBOT_VERSIONS[@]}"; do [ "$v" = "$LEROBOT_VERSION" ] &&
 VENV="$(venv_dir_for "$LEROBOT_VERSION")"
 log() { echo "[setup lerobot-$LEROBOT_VERSION] $*"; }
 
-find_python() {
-  local cands=() c
-  [ -n "${PYTHON:-}" ] && cands+=("$PYTHON")
-  cands+=(python3.12 python3.13 python3 python)  # 3.12 first: the version everything is tested on
-  if command -v pyenv >/dev/null 2>&1; then
-    local root; root="$(pyenv root)"
-    for c in "$root"/versions/3.1[2-9]*/bin/python3 "$root"/versions/3.[2-9][0-9]*/bin/python3; do
-      [ -x "$c" ] && cands+=("$c")
-    done
-  fi
-  for c in "$HOME"/.pyenv/versions/3.1[2-9]*/bin/python3 /usr/local/bin/python3.1[2-9] /usr/bin/python3.1[2-9]; do
-    [ -x "$c" ] && cands+=("$c")
-  done
-  for c in "${cands[@]}"; do
-    if command -v "$c" >/dev/null 2>&1 && "$c" -c 'import sys, venv, ensurepip; sys.exit(0 if sys.version_info >= (3, 12) else 1)' 2>/dev/null; then
-      command -v "$c"; return 0
-    fi
-  done
-  return 1
-}
+# shellcheck source=find_python.sh
+source scripts/find_python.sh
 
 hash_deps() {
   { sha256sum pyproject.toml scripts/setup_env.sh scripts/check_freeze.py scripts/lerobot_versions.sh; echo "lerobot==$LEROBOT_VERSION"; } \

@@ -1,92 +1,40 @@
-"""Shared fixtures: tiny real LeRobot datasets built locally (no hub)."""
+"""Shared fixtures: tiny real LeRobot datasets built locally (no hub), the test tiers (tests/tiers.py).
+
+What the tests share lives in tests/support.py; the names are re-exported here for the modules that
+import them from ``conftest``.
+"""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
 
-import numpy as np
 import pytest
+from support import TEST_ENV
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-os.environ.setdefault("WANDB_MODE", "disabled")
-os.environ.setdefault("MUJOCO_GL", "egl")
+for _k, _v in TEST_ENV.items():
+    os.environ.setdefault(_k, _v)
 
-def _tracking_off() -> list[str]:
-    """LeRobot 0.7 turns trackio on by default (a local DB under ~/.cache); the tests keep it off."""
-    from lerobot_anchors.compat import tracking_flag_prefix
+from support import glfw_without_probe  # noqa: E402
 
-    return ["--trackio.enable=false"] if tracking_flag_prefix() == "trackio" else []
+glfw_without_probe()  # importing glfw would start a process in the first unit test that touches MuJoCo
 
+from support import (  # noqa: E402,F401  (re-exported)
+    FETCH_SHORT,
+    TINY_POLICY,
+    TINY_TASKS,
+    TRACKING_OFF,
+    assert_clean_error,
+    cli_env,
+    console_script,
+    make_lowdim_dataset,
+    run_cli,
+    run_main,
+    tiny_run_flags,
+    tree_listing,
+)
 
-TRACKING_OFF = _tracking_off()
-
-# A DiffusionPolicy small enough for CPU tests (~30k parameters), as CLI flags.
-TINY_POLICY = [
-    "--policy.type=diffusion",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.horizon=8",
-    "--policy.n_action_steps=4",
-    "--policy.drop_n_last_frames=3",
-    "--policy.down_dims=[16,32]",
-    "--policy.diffusion_step_embed_dim=16",
-    "--policy.num_inference_steps=4",
-    "--policy.noise_scheduler_type=DDIM",
-    *TRACKING_OFF,
-]
-TINY_TASKS = ["reach the left target", "reach the right target", "reach the far target"]
-
-
-def make_lowdim_dataset(
-    root: Path,
-    repo_id: str = "local/tiny",
-    tasks=TINY_TASKS,
-    episodes_per_task: int = 4,
-    length: int = 30,
-    seed=0,
-    nan_at: tuple[int, int] | None = None,
-):
-    """A real LeRobot v3 dataset: state (4), env state (6), action (2); each task pushes the action one way.
-
-    ``nan_at=(episode, frame)`` puts a NaN into that frame's ``observation.state`` (bad-input tests).
-    """
-    from lerobot.datasets import LeRobotDataset
-
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (4,), "names": None},
-        "observation.environment_state": {"dtype": "float32", "shape": (6,), "names": None},
-        "action": {"dtype": "float32", "shape": (2,), "names": None},
-    }
-    ds = LeRobotDataset.create(repo_id, fps=10, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(seed)
-    directions = {
-        t: np.array([np.cos(a), np.sin(a)], np.float32)
-        for t, a in zip(tasks, np.linspace(0, np.pi, len(tasks)))
-    }
-    for ep in range(episodes_per_task * len(tasks)):
-        task = tasks[ep % len(tasks)]
-        pos = rng.normal(size=2).astype(np.float32) * 0.1
-        for frame in range(length):
-            act = directions[task] * 0.1 + rng.normal(size=2).astype(np.float32) * 0.01
-            state = np.concatenate([pos, act]).astype(np.float32)
-            if nan_at == (ep, frame):
-                state[1] = np.nan
-            ds.add_frame(
-                {
-                    "observation.state": state,
-                    "observation.environment_state": np.concatenate([pos, -pos, [0.0, 1.0]]).astype(
-                        np.float32
-                    ),
-                    "action": act,
-                    "task": task,
-                }
-            )
-            pos = pos + act
-        ds.save_episode()
-    ds.finalize()
-    return ds
+pytest_plugins = ["tiers"]
 
 
 @pytest.fixture(scope="session")
@@ -94,9 +42,6 @@ def tiny_dataset(tmp_path_factory) -> tuple[str, Path]:
     root = tmp_path_factory.mktemp("data") / "tiny"
     make_lowdim_dataset(root)
     return "local/tiny", root
-
-
-FETCH_SHORT = ["push_left", "push_right", "push_far"]
 
 
 @pytest.fixture(scope="session")
@@ -118,65 +63,9 @@ def fetch_dataset(tmp_path_factory) -> tuple[str, Path]:
     return "local/fg", root
 
 
-# ---- subprocess helpers for CLI tests (shared by the bad-input, generate and push tests) ---------------
+@pytest.fixture(scope="session")
+def session_cache(tmp_path_factory):
+    """Datasets and tiny runs built once per session, keyed by their arguments (support.SessionCache)."""
+    from support import SessionCache
 
-
-def console_script(name: str) -> Path:
-    """The installed console script ``name`` of the interpreter running the tests (its venv's bin/)."""
-    import sys
-
-    path = Path(sys.executable).parent / name
-    if not path.exists():
-        pytest.skip(f"console script {name} is not installed next to {sys.executable}")
-    return path
-
-
-def cli_env(**overrides: str | None) -> dict[str, str]:
-    """The tests' environment for a CLI subprocess: one thread, offline hub, no wandb; ``None`` removes."""
-    env = {
-        **os.environ,
-        "OMP_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1",
-        "HF_HUB_OFFLINE": "1",
-        "WANDB_MODE": "disabled",
-        "MUJOCO_GL": "egl",
-    }
-    for key, value in overrides.items():
-        if value is None:
-            env.pop(key, None)
-        else:
-            env[key] = value
-    return env
-
-
-def run_cli(name: str, *args: str, env: dict[str, str] | None = None, timeout: float = 300, cwd=None):
-    """Run console script ``name`` with ``args``; returns the ``CompletedProcess`` (text, captured)."""
-    import subprocess
-
-    return subprocess.run(
-        [str(console_script(name)), *args],
-        env=env or cli_env(),
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=cwd,
-    )
-
-
-def assert_clean_error(code: int, err: str, expected_code: int, *needles: str) -> str:
-    """A CLI refused cleanly: exit code, no traceback, and one ``<prog>: ...`` line naming every needle.
-
-    Returns that line.
-    """
-    assert code == expected_code, f"exit {code}, expected {expected_code}; stderr:\n{err[-3000:]}"
-    assert "Traceback" not in err, err[-3000:]
-    lines = [line for line in err.splitlines() if line.startswith("lerobot-")]
-    assert len(lines) == 1, f"expected one error line, got {lines!r}; stderr:\n{err[-3000:]}"
-    for needle in needles:
-        assert needle in lines[0], f"{needle!r} not in the error line {lines[0]!r}"
-    return lines[0]
-
-
-def tree_listing(root: Path) -> list[str]:
-    """Every path under ``root`` (relative, sorted, hidden ones included): to assert nothing was written."""
-    return sorted(str(p.relative_to(root)) for p in Path(root).rglob("*"))
+    return SessionCache(tmp_path_factory.mktemp("session_cache"))

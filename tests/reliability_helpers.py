@@ -1,9 +1,14 @@
-"""Fault-injection harness shared by tests/test_reliability.py and benchmarks/fault_matrix.py.
+"""Fault-injection harness shared by tests/test_reliability.py, tests/test_video.py and
+benchmarks/fault_matrix.py.
 
-A run of ``lerobot-continual-train`` in a subprocess, with huggingface_hub routed to the loopback hub of
-tests/test_push.py, killed at named points through the hooks of ``lerobot_anchors.train.state``
-(``LEROBOT_ANCHORS_CRASH_AT`` / ``LEROBOT_ANCHORS_SIGNAL_AT``), and the outcome that must not depend on
-the faults: success and loss matrices, every boundary's manifest, the weights of every checkpoint.
+A ``lerobot-continual-train`` run, with huggingface_hub routed to the loopback hub of tests/hub_support.py,
+killed at named points through the hooks of ``lerobot_anchors.train.state`` (``LEROBOT_ANCHORS_CRASH_AT`` /
+``LEROBOT_ANCHORS_SIGNAL_AT``), and the outcome that must not depend on the faults: success and loss
+matrices, every boundary's manifest, the weights of every checkpoint.
+
+Two ways to run it: :func:`run_train_forked` (a forked child of the test process: a real process that
+``os._exit``s and takes real signals, without an interpreter start; the integration tier) and
+:func:`run_train` (a new interpreter, for the e2e tier and the benchmark).
 """
 
 from __future__ import annotations
@@ -13,48 +18,44 @@ import hashlib
 import json
 import os
 import re
-import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
+from hub_support import HUB_TOKEN, FakeHub, hub_env
+from support import CliResult
 
 from lerobot_anchors.train.state import CRASH_ENV, SIGNAL_ENV
 
+__all__ = [
+    "CRASH_RC",
+    "HUB_TOKEN",
+    "SIGTERM_RC",
+    "TRAIN_CLI",
+    "Fault",
+    "fault_env",
+    "fault_schedule",
+    "has_traceback",
+    "outcome",
+    "run_train",
+    "run_train_forked",
+]
+
 CRASH_RC = 17  # maybe_crash's os._exit code: nothing of the run's own cleanup ran
 SIGTERM_RC = 143  # a run stopped at a safe point by SIGTERM
-HUB_TOKEN = "hf_fake_token_for_tests"
+TRAIN_CLI = "lerobot-continual-train"
 
 
-def train_driver() -> str:
-    """``lerobot-continual-train`` with huggingface_hub routed to the loopback hub of tests/test_push.py."""
-    from test_push import DRIVER
-
-    head, sep, _ = DRIVER.partition("from lerobot_anchors.cli.buffer import main")
-    port = 'PORT = int(os.environ["FAKE_HUB_PORT"])'
-    assert sep and port in head, (
-        "tests/test_push.py's DRIVER changed: update reliability_helpers.train_driver"
-    )
-    # Without a hub (the uninterrupted run) the routing points at the closed discard port.
-    head = head.replace(port, 'PORT = int(os.environ.get("FAKE_HUB_PORT", "9"))')
-    return head + "from lerobot_anchors.cli.train import main\n\nmain()\n"
+def _timeout(timeout: float | None) -> float:
+    """``timeout``, else ``$RELIABILITY_TIMEOUT_S``, else 900 s (a tiny run takes ~1 min on an idle core; a
+    shared machine under heavy load needs more)."""
+    return float(os.environ.get("RELIABILITY_TIMEOUT_S", "900")) if timeout is None else timeout
 
 
-def fault_env(tmp: Path, hub=None, **points: str) -> dict[str, str]:
-    """The subprocess environment: one thread, offline unless ``hub`` (loopback only, every proxy a closed
-    port), and the fault point(s) ``crash=`` / ``signal=`` (``step:<global step>``, ``mining:<n>``, ...)."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "WANDB_MODE": "disabled",
-           "MUJOCO_GL": "egl", "HF_HUB_OFFLINE": "1"}  # fmt: skip
-    env.pop(CRASH_ENV, None)
-    env.pop(SIGNAL_ENV, None)
-    if hub is not None:
-        dead = "http://127.0.0.1:9"
-        env.pop("HF_HUB_OFFLINE")
-        env.update(
-            HF_ENDPOINT=hub.url, HF_TOKEN=HUB_TOKEN, HF_HUB_DISABLE_TELEMETRY="1",
-            HF_HUB_DISABLE_XET="1", HF_HOME=str(tmp / "hf_home"), FAKE_HUB_PORT=str(hub.port),
-            HTTPS_PROXY=dead, HTTP_PROXY=dead, ALL_PROXY=dead, NO_PROXY="127.0.0.1,localhost",
-        )  # fmt: skip
+def fault_env(tmp: Path, hub: FakeHub | None = None, **points: str) -> dict[str, str]:
+    """The run's environment (``hub_support.hub_env``: one thread, offline unless ``hub``, loopback only)
+    with the fault point(s) ``crash=`` / ``signal=`` (``step:<global step>``, ``mining:<n>``, ...)."""
+    env = hub_env(tmp, hub, **{CRASH_ENV: None, SIGNAL_ENV: None})
     if "crash" in points:
         env[CRASH_ENV] = points["crash"]
     if "signal" in points:
@@ -62,18 +63,28 @@ def fault_env(tmp: Path, hub=None, **points: str) -> dict[str, str]:
     return env
 
 
-def run_train(tmp: Path, args: list[str], env: dict[str, str], timeout: float | None = None, prefix=()):
-    """One ``lerobot-continual-train`` process (``prefix``: e.g. ``["nice", "-n", "5"]``). ``timeout``
-    defaults to ``$RELIABILITY_TIMEOUT_S`` or 900 s (a tiny run takes ~1 min on an idle core; a shared
-    machine under heavy load needs more)."""
-    if timeout is None:
-        timeout = float(os.environ.get("RELIABILITY_TIMEOUT_S", "900"))
-    driver = tmp / "train_driver.py"
-    if not driver.exists():
-        tmp.mkdir(parents=True, exist_ok=True)
-        driver.write_text(train_driver())
-    cmd = [*prefix, sys.executable, str(driver), *args]
-    return subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+def run_train(
+    tmp: Path, args: list[str], env: dict[str, str], timeout: float | None = None, prefix=()
+) -> CliResult:
+    """One ``lerobot-continual-train`` process (``prefix``: e.g. ``["nice", "-n", "5"]``), its driver in
+    ``tmp``, huggingface_hub pointed at ``$FAKE_HUB_PORT`` of ``env``. e2e tier / benchmarks only."""
+    import subprocess
+
+    from hub_support import write_driver
+
+    cmd = [*prefix, sys.executable, str(write_driver(tmp, TRAIN_CLI)), *map(str, args)]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=_timeout(timeout))
+    return CliResult(res.returncode, res.stdout, res.stderr, cmd)
+
+
+def run_train_forked(args: list[str], env: dict[str, str], timeout: float | None = None) -> CliResult:
+    """``lerobot-continual-train``'s ``main()`` in a forked child with ``env`` (``support.run_forked``),
+    huggingface_hub pointed at ``$FAKE_HUB_PORT`` of ``env``: the fault hooks ``os._exit`` it or send it a
+    real SIGTERM; the return code is what a process would return."""
+    from hub_support import route_to_hub
+    from support import run_forked
+
+    return run_forked(TRAIN_CLI, *args, env=env, timeout=_timeout(timeout), before=route_to_hub)
 
 
 # torchcodec without FFmpeg (LeRobot 0.6.1 logs it at import): a library's warning, not a traceback of ours.

@@ -21,6 +21,8 @@ from lerobot_anchors.adapters import (
 
 torch.set_num_threads(1)
 
+pytestmark = pytest.mark.unit  # the diffusion adapter on a tiny in-process policy (no run, no process)
+
 from lerobot.datasets.factory import resolve_delta_timestamps  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig  # noqa: E402

@@ -115,3 +115,17 @@ def test_the_trainer_has_no_branch_on_a_strategy_name():
             if needle in text:
                 offenders.append(f"{path.name}: {needle}")
     assert not offenders, offenders
+
+
+@pytest.mark.xfail(strict=True, reason="issue 25: train -> cli imports")
+def test_the_trainer_does_not_import_the_clis():
+    """``lerobot_anchors.train`` is the library the CLIs wrap: it must not import ``lerobot_anchors.cli``
+    (today train/entry.py, train/hub.py and train/override.py import ``cli.errors``: issue 25)."""
+    bad = sorted(
+        (m, t)
+        for m, deps in import_graph().items()
+        if m == "lerobot_anchors.train" or m.startswith("lerobot_anchors.train.")
+        for t in deps
+        if t == "lerobot_anchors.cli" or t.startswith("lerobot_anchors.cli.")
+    )
+    assert not bad, bad

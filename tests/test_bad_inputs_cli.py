@@ -7,8 +7,9 @@ no training step began: the module's autouse harness sets ``LEROBOT_ANCHORS_CRAS
 hook at the end of a run's first training step) and turns that hook's ``os._exit`` into a recorded failure
 in-process, and into exit code 17 in a subprocess, so a bad input that would train fails its test
 visibly (``test_the_harness_catches_a_run_that_trains`` shows it does). The cases call the wrapped
-``main`` in-process (fast); one subprocess test per exit-code contract checks the installed console
-scripts end to end.
+``main`` in-process (fast: ``generate``/``buffer`` cases are unit tests, ``lerobot-continual-train`` cases
+integration, through ``support.run_main``); one real process per console script (e2e) checks the
+installed script's exit code.
 """
 
 from __future__ import annotations
@@ -16,18 +17,20 @@ from __future__ import annotations
 import errno
 import json
 import os
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import (
+from support import (
     TINY_POLICY,
     TINY_TASKS,
     assert_clean_error,
     cli_env,
-    make_lowdim_dataset,
+    draccus_help_cached,
+    logging_disabled,
+    lowdim_dataset,
     run_cli,
+    run_main,
     tree_listing,
 )
 
@@ -86,14 +89,20 @@ def workdir(tmp_path, monkeypatch):
     return tmp_path
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _fast_parses():
+    """draccus re-reads every config class's source per parse; memoised here (support.draccus_help_cached)."""
+    with draccus_help_cached():
+        yield
+
+
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory):
+def run_dir(tmp_path_factory, session_cache):
     """A continual run dir with a valid manifest at task 1 and a train config naming a real (small) dataset."""
     from lerobot_anchors.samplers.budget import Budget
     from lerobot_anchors.samplers.manifest import BufferManifest
 
-    repo_id, root = "local/tiny_bad", tmp_path_factory.mktemp("bad_src") / "ds"
-    make_lowdim_dataset(root, repo_id, episodes_per_task=1, length=20)
+    repo_id, root = lowdim_dataset(session_cache, "local/tiny_bad", episodes_per_task=1, length=20)
     run = tmp_path_factory.mktemp("bad_run")
     (run / "continual/tasks/00_reach_the_left_target").mkdir(parents=True)
     task1 = run / "continual/tasks/01_reach_the_right_target"
@@ -288,12 +297,12 @@ BUFFER_CASES = {
 
 
 @pytest.fixture(scope="module")
-def train_data(tmp_path_factory) -> dict[str, tuple[str, Path]]:
+def train_data(session_cache) -> dict[str, tuple[str, Path]]:
     """Two tiny real datasets: a good one and one with a NaN at episode 2, frame 7 of observation.state."""
-    base = tmp_path_factory.mktemp("train_bad")
-    make_lowdim_dataset(base / "ok", repo_id="local/bad_ok", episodes_per_task=2, length=20)
-    make_lowdim_dataset(base / "nan", repo_id="local/bad_nan", episodes_per_task=2, length=20, nan_at=(2, 7))
-    return {"ok": ("local/bad_ok", base / "ok"), "nan": ("local/bad_nan", base / "nan")}
+    return {
+        "ok": lowdim_dataset(session_cache, "local/bad_ok", episodes_per_task=2, length=20),
+        "nan": lowdim_dataset(session_cache, "local/bad_nan", episodes_per_task=2, length=20, nan_at=(2, 7)),
+    }
 
 
 def _train(W: Path, D: dict, *extra: str, data: str = "ok") -> list[str]:
@@ -407,47 +416,28 @@ TRAIN_CASES = {
 }
 
 
-def train_main(argv: list[str]) -> int:
-    """``lerobot-continual-train`` in-process: the console script's ``main`` with ``sys.argv`` set.
-
-    The root logger's handlers and level are restored afterwards: LeRobot's set-up adds a handler bound
-    to this test's (captured) stderr, which would print logging errors into the next test's.
-    """
-    import logging
-    from unittest import mock
-
-    from lerobot_anchors.cli import train as train_cli
-
-    root = logging.getLogger()
-    handlers, level = root.handlers[:], root.level
-    logging.disable(logging.INFO)  # draccus logs every field it parses at DEBUG: seconds per case
-    try:
-        with mock.patch.object(sys, "argv", ["lerobot-continual-train", *argv]):
-            train_cli.main()
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else 1
-    finally:
-        logging.disable(logging.NOTSET)
-        for h in root.handlers[:]:
-            if h not in handlers:
-                root.removeHandler(h)
-        root.setLevel(level)
-    return 0
+def train_main(argv: list[str]):
+    """``lerobot-continual-train`` in-process (``support.run_main``), INFO and below muted (draccus logs
+    every field it parses at DEBUG): the ``CliResult`` (exit code, stdout, stderr)."""
+    with logging_disabled():
+        return run_main("lerobot-continual-train", *argv)
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("name", sorted(TRAIN_CASES))
-def test_train_cli_refuses(name, workdir, train_data, capsys):
+def test_train_cli_refuses(name, workdir, train_data):
     build, code, needles = TRAIN_CASES[name]
     before = tree_listing(workdir)
-    rc = train_main(build(workdir, train_data))
-    assert_clean_error(rc, capsys.readouterr().err, code, *needles)
+    res = train_main(build(workdir, train_data))
+    assert_clean_error(res.returncode, res.stderr, code, *needles)
     assert tree_listing(workdir) == before, "a refused command wrote something"
 
 
-def test_the_harness_catches_a_run_that_trains(workdir, train_data, capsys, kill_if_training_starts):
+@pytest.mark.integration
+def test_the_harness_catches_a_run_that_trains(workdir, train_data, kill_if_training_starts):
     """The valid base command of the train cases does reach a training step, and the harness stops it."""
-    rc = train_main(_train(workdir, train_data))
-    assert kill_if_training_starts == [CRASH_RC] and rc != 0, capsys.readouterr().err[-3000:]
+    res = train_main(_train(workdir, train_data))
+    assert kill_if_training_starts == [CRASH_RC] and res.returncode != 0, res.stderr[-3000:]
     kill_if_training_starts.clear()  # expected here: do not fail the teardown
 
 
@@ -524,15 +514,17 @@ def test_check_output_dir():
     assert not Path("/tmp/lerobot_anchors_check_output_dir_does_not_exist").exists()
 
 
-# ---- the exit-code contracts, through the installed console scripts (one subprocess each) -------------
+# ---- the exit-code contracts, through the installed console scripts (one real process each: e2e) ------
 
 
+@pytest.mark.e2e
 def test_usage_error_exit_code_2_subprocess(tmp_path):
     res = run_cli("lerobot-anchors-generate", "--suite=fetch_goal", f"--root={tmp_path / 'x'}", timeout=120)
     assert_clean_error(res.returncode, res.stderr, EXIT_USAGE, "--suite", "allowed: fetch_goals")
     assert tree_listing(tmp_path) == []
 
 
+@pytest.mark.e2e
 def test_runtime_error_exit_code_1_subprocess(tmp_path):
     res = run_cli(
         "lerobot-anchors-buffer",
@@ -544,6 +536,7 @@ def test_runtime_error_exit_code_1_subprocess(tmp_path):
     assert_clean_error(res.returncode, res.stderr, EXIT_FAILURE, "offline", "me/never_downloaded_buffer")
 
 
+@pytest.mark.e2e
 def test_train_refusal_exit_code_2_subprocess(tmp_path, train_data):
     """Through the installed console script, with the harness's crash point inherited: the NaN data is
     refused (exit 2) after the metadata is read, the latest pre-training check, and no step begins (17)."""

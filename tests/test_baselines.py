@@ -1,13 +1,12 @@
-"""MIR and GSS, the baselines that need the policy: pure selection logic and a real DiffusionPolicy."""
+"""MIR and GSS, the baselines that need the policy: pure selection logic and a real DiffusionPolicy (unit:
+in-process, a tiny policy), and a tiny continual run of each through the trainer (integration, in-process)."""
 
 from __future__ import annotations
-
-import subprocess
 
 import numpy as np
 import pytest
 import torch
-from test_trainer_e2e import BIN, ENV, continual_args, read, task_dirs
+from support import continual_run, fetch_run_flags, read_json, task_dirs
 
 from lerobot_anchors.samplers import BufferManifest
 from lerobot_anchors.samplers.strategies.gss import frame_gradients, gss_greedy
@@ -124,31 +123,23 @@ def test_frame_gradients_are_unit_and_deterministic(tiny_policy):
     assert g1.shape[1] <= 5000 or g1.shape[1] == sum(p.numel() for p in list(policy.parameters())[-1:])
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize("sampler", ["mir", "gss"])
-def test_trainer_runs_mir_and_gss(fetch_dataset, tmp_path, sampler):
-    out = tmp_path / sampler
-    res = subprocess.run(
-        [
-            str(BIN / "lerobot-continual-train"),
-            *continual_args(
-                fetch_dataset,
-                out,
-                sampler=sampler,
-                steps=3,
-                extra=["--continual.eval.enable=false", "--continual.miner.measure_concentration=true"],
-            ),
-        ],
-        capture_output=True,
-        text=True,
-        env=ENV,
-        timeout=600,
+def test_trainer_runs_mir_and_gss(fetch_dataset, session_cache, sampler):
+    out, _ = continual_run(
+        session_cache,
+        fetch_run_flags(
+            fetch_dataset,
+            sampler=sampler,
+            steps=3,
+            extra=["--continual.eval.enable=false", "--continual.miner.measure_concentration=true"],
+        ),
     )
-    assert res.returncode == 0, res.stderr[-3000:]
     for n, d in enumerate(task_dirs(out)[1:], start=1):
         m = BufferManifest.load(d / "buffer_manifest.json")
         assert m.sampler == sampler and len(m) > 0 and set(m.task_ids.tolist()) <= set(range(n))
-        counts = read(d / "replay_counts.json")
+        counts = read_json(d / "replay_counts.json")
         assert sum(counts["counts"]) == 3 * 4  # 3 steps x round(0.5 * 8) replay slots
-        assert read(d / "buffer_stats.json")["anchor_concentration"] is not None or len(m) == 0
+        assert read_json(d / "buffer_stats.json")["anchor_concentration"] is not None or len(m) == 0
         if sampler == "gss":
             assert set(m.reasons.tolist()) == {"gss"}

@@ -9,6 +9,9 @@
   the same frames, and the artifacts say ``frames``.
 * Bad input (a mode value, a mode without a source, an export with other features) is refused before
   any training, naming the flag or the key.
+
+Tiers: mode resolution and the checks are unit tests; everything that reads the module's exported run
+(trained in-process through ``train.context``/``train.loop``) is integration.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_POLICY, TINY_TASKS, make_lowdim_dataset
+from support import TINY_POLICY, TINY_TASKS, make_lowdim_dataset, parse_continual_config
 
 from lerobot_anchors.errors import ContinualConfigError
 from lerobot_anchors.samplers import BufferManifest
@@ -88,12 +91,10 @@ def run_args(repo_id: str, root: Path, tasks: list[str], out: Path, *extra: str)
 
 
 def _context(args: list[str]):
-    from test_registry import parse
-
     from lerobot_anchors.train.context import build_context
     from lerobot_anchors.train.entry import prepare_config
 
-    cfg = parse(args)
+    cfg = parse_continual_config(args)
     resuming = prepare_config(cfg)
     return build_context(cfg), resuming
 
@@ -196,17 +197,15 @@ def test_feature_and_batch_checks_name_the_key():
 
 
 def test_bad_mode_value_is_refused_naming_the_flag(tiny_dataset, tmp_path):
-    from test_registry import parse
-
     from lerobot_anchors.train.entry import prepare_config
 
     repo_id, root = tiny_dataset
     base = [f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", *TINY_POLICY, "--continual.eval.enable=false",
             f"--continual.tasks=[{','.join(TINY_TASKS[:2])}]", f"--output_dir={tmp_path / 'run'}"]  # fmt: skip
-    cfg = parse([*base, "--continual.buffer.source=/x", "--continual.buffer.source_mode=foreign"])
+    cfg = parse_continual_config([*base, "--continual.buffer.source=/x", "--continual.buffer.source_mode=foreign"])
     with pytest.raises(ContinualConfigError, match="--continual.buffer.source_mode='foreign'.*auto, frames, provenance"):
         prepare_config(cfg)
-    cfg = parse([*base, "--continual.buffer.source_mode=frames"])
+    cfg = parse_continual_config([*base, "--continual.buffer.source_mode=frames"])
     with pytest.raises(ContinualConfigError, match="source_mode=frames has no effect without --continual.buffer.source"):
         prepare_config(cfg)
     assert not (tmp_path / "run").exists()
@@ -215,9 +214,9 @@ def test_bad_mode_value_is_refused_naming_the_flag(tiny_dataset, tmp_path):
 # ── end to end ─────────────────────────────────────────────────────────────────────────────────────
 
 
-@pytest.mark.slow
-def test_auto_picks_provenance_when_the_source_is_present(exported):
-    out = exported.base / "provenance"
+@pytest.mark.integration
+def test_auto_picks_provenance_when_the_source_is_present(exported, tmp_path):
+    out = tmp_path / "provenance"
     _run(run_args("local/h1_a", exported.data_a, TASKS_A, out, f"--continual.buffer.source={exported.export}"))
     original, replayed = _manifests(exported.first)[1], _manifests(out)
     assert len(replayed[0]) == 0  # provenance: nothing is past at task 0
@@ -229,8 +228,8 @@ def test_auto_picks_provenance_when_the_source_is_present(exported):
     assert record["mode"] == "provenance" and record["requested_mode"] == "auto"
 
 
-@pytest.mark.slow
-def test_frames_mode_replays_the_export_without_the_source(exported, dataset_b, monkeypatch):
+@pytest.mark.integration
+def test_frames_mode_replays_the_export_without_the_source(exported, dataset_b, monkeypatch, tmp_path):
     from lerobot.datasets import LeRobotDataset
     from lerobot.datasets.factory import resolve_delta_timestamps
 
@@ -241,7 +240,7 @@ def test_frames_mode_replays_the_export_without_the_source(exported, dataset_b, 
     away = exported.base / "a_moved_away"
     shutil.move(str(exported.data_a), away)  # the source dataset is not on this machine
     try:
-        out = exported.base / "frames"
+        out = tmp_path / "frames"
         args = run_args("local/h1_b", dataset_b, TASKS_B, out, f"--continual.buffer.source={exported.export}",
                         "--continual.steps_per_task=2", "--save_freq=1")  # fmt: skip
         monkeypatch.setenv(SIGNAL_ENV, "step:1")  # a SIGTERM inside task 0: safe stop with a checkpoint
@@ -293,7 +292,7 @@ def test_frames_mode_replays_the_export_without_the_source(exported, dataset_b, 
 
     # the streamed path (--continual.in_memory=false) serves the same frames through LeRobot's items
     ctx.cfg.continual.in_memory = False
-    td = build_training_data(ctx.cfg, ctx.sources, ctx.frames, out_dir=exported.base / "streamed", progress=False,
+    td = build_training_data(ctx.cfg, ctx.sources, ctx.frames, out_dir=tmp_path / "streamed", progress=False,
                              buffer=ctx.buffer_replay)  # fmt: skip
     streamed = torch.utils.data.default_collate([td.data[int(i)] for i in manifests[0].indices])
     assert set(streamed) == set(got) - {"dataset_index"}
@@ -301,7 +300,7 @@ def test_frames_mode_replays_the_export_without_the_source(exported, dataset_b, 
         assert streamed[key].shape == got[key].shape and torch.equal(streamed[key], got[key]), key
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_an_export_with_other_features_is_refused_before_training(exported, tmp_path):
     root = tmp_path / "lowdim"
     make_lowdim_dataset(root, "local/h1_lowdim", tasks=TASKS_B, episodes_per_task=2, length=12)
@@ -314,7 +313,7 @@ def test_an_export_with_other_features_is_refused_before_training(exported, tmp_
     assert not (out / "checkpoints").exists()
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_one_frame_camera_windows_take_the_video_layout(exported, dataset_b):
     """With ``n_obs_steps=1`` LeRobot gives a video camera as ``(C, H, W)`` but an image one as
     ``(1, C, H, W)``: the export's frames (images) are served in the run's (video) layout, in memory and

@@ -1,24 +1,16 @@
-"""The plugin as users meet it: installed entry points, run in subprocesses."""
+"""The plugin as users meet it: the install contract through installed entry points in real processes
+(e2e: discovered by a fresh LeRobot, ``lerobot-train --help`` lists ``--continual.*``, stock
+``lerobot-train`` untouched), the routing and the checks in-process."""
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
-from pathlib import Path
 
 import pytest
-from conftest import TINY_POLICY
-
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"}
+from support import TINY_POLICY, draccus_help_cached, parse_continual_config, run_cli, run_main, run_python
 
 
-def run(cmd: list[str], timeout: int = 300) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=timeout)
-
-
+@pytest.mark.e2e
 def test_plugin_is_discovered_by_lerobot():
     code = (
         "import sys\n"
@@ -28,15 +20,16 @@ def test_plugin_is_discovered_by_lerobot():
         "print('lerobot_policy_anchors' in sys.modules, 'lerobot_anchors' in sys.modules)\n"
         "print(sorted(EnvConfig.get_known_choices()))\n"
     )
-    out = run([sys.executable, "-c", code])
+    out = run_python(code)
     assert out.returncode == 0, out.stderr
     first, choices = out.stdout.strip().splitlines()[-2:]
     assert first == "True True"
     assert "fetch_goals" in choices and "metaworld_pairs" in choices
 
 
+@pytest.mark.e2e
 def test_lerobot_train_help_lists_continual_flags():
-    out = run([str(BIN / "lerobot-train"), "--help"])
+    out = run_cli("lerobot-train", "--help")
     assert out.returncode == 0, out.stderr[-2000:]
     for flag in (
         "--continual.sampler",
@@ -52,37 +45,33 @@ def test_lerobot_train_help_lists_continual_flags():
         assert flag in out.stdout, flag
 
 
+@pytest.mark.e2e
 def test_stock_lerobot_train_is_untouched(tiny_dataset, tmp_path):
     repo_id, root = tiny_dataset
     out_dir = tmp_path / "stock"
-    out = run(
-        [
-            str(BIN / "lerobot-train"),
-            f"--dataset.repo_id={repo_id}",
-            f"--dataset.root={root}",
-            *TINY_POLICY,
-            "--steps=2",
-            "--batch_size=4",
-            "--num_workers=0",
-            "--save_freq=2",
-            "--log_freq=1",
-            f"--output_dir={out_dir}",
-        ]
+    out = run_cli(
+        "lerobot-train",
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        *TINY_POLICY,
+        "--steps=2",
+        "--batch_size=4",
+        "--num_workers=0",
+        "--save_freq=2",
+        "--log_freq=1",
+        f"--output_dir={out_dir}",
     )
     assert out.returncode == 0, out.stderr[-3000:]
     cfg_file = out_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
     cfg = json.loads(cfg_file.read_text())
     assert "continual" not in cfg
-    # ... and stock LeRobot's own config class can load it back (i.e. resume it).
-    code = (
-        "import lerobot.policies\n"
-        "from lerobot.configs.train import TrainPipelineConfig\n"
-        f"c = TrainPipelineConfig.from_pretrained({str(cfg_file)!r})\n"
-        "print(type(c).__name__, c.steps)\n"
-    )
-    back = run([sys.executable, "-c", code])
-    assert back.returncode == 0, back.stderr[-2000:]
-    assert back.stdout.strip().splitlines()[-1] == "TrainPipelineConfig 2"
+    # ... and stock LeRobot's own config class can load it back (i.e. resume it). In this process: the
+    # plugin leaves TrainPipelineConfig alone (it swaps only lerobot_train.train, for --continual.* argv).
+    import lerobot.policies  # noqa: F401 - registers --policy.type choices
+    from lerobot.configs.train import TrainPipelineConfig
+
+    back = TrainPipelineConfig.from_pretrained(str(cfg_file))
+    assert (type(back).__name__, back.steps) == ("TrainPipelineConfig", 2)
 
 
 BAD = [
@@ -106,8 +95,6 @@ BAD = [
 @pytest.mark.parametrize("flags,needle,allowed", BAD, ids=[b[1][:30] for b in BAD])
 def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle, allowed):
     """In-process: parse the flags as the CLI does, then the checks that run before any data or weight."""
-    from test_registry import parse
-
     from lerobot_anchors.errors import ContinualConfigError
     from lerobot_anchors.train.context import build_context
     from lerobot_anchors.train.entry import prepare_config
@@ -118,17 +105,18 @@ def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle,
         if any(f.startswith("--continual.tasks") for f in flags)
         else ["--continual.tasks=[reach the left target,reach the right target]"]
     )
-    cfg = parse(
-        [
-            f"--dataset.repo_id={repo_id}",
-            f"--dataset.root={root}",
-            *TINY_POLICY,
-            *flags,
-            *base_tasks,
-            "--continual.eval.enable=false",
-            f"--output_dir={tmp_path / 'bad'}",
-        ]
-    )
+    with draccus_help_cached():
+        cfg = parse_continual_config(
+            [
+                f"--dataset.repo_id={repo_id}",
+                f"--dataset.root={root}",
+                *TINY_POLICY,
+                *flags,
+                *base_tasks,
+                "--continual.eval.enable=false",
+                f"--output_dir={tmp_path / 'bad'}",
+            ]
+        )
     with pytest.raises(ContinualConfigError) as err:
         prepare_config(cfg)
         build_context(cfg)
@@ -136,21 +124,23 @@ def test_bad_continual_values_are_refused(tiny_dataset, tmp_path, flags, needle,
     assert not (tmp_path / "bad").exists()  # refused before anything was written
 
 
+@pytest.mark.integration
 def test_lerobot_train_routes_continual_flags(tiny_dataset, tmp_path):
     """``lerobot-train --continual.sampler=...`` reaches the continual trainer (here: its validation), and
-    the exit-code contract holds through the installed console script: 2, one line, no traceback."""
+    the exit-code contract holds through ``lerobot-train``'s ``main``: 2, one line, no traceback (the
+    installed script's exit code is the e2e smoke run's)."""
     repo_id, root = tiny_dataset
-    out = run(
-        [
-            str(BIN / "lerobot-train"),
+    with draccus_help_cached():
+        out = run_main(
+            "lerobot-train",
             f"--dataset.repo_id={repo_id}",
             f"--dataset.root={root}",
             *TINY_POLICY,
             "--continual.sampler=nonsense",
             "--continual.tasks=[reach the left target]",
             f"--output_dir={tmp_path / 'x'}",
-        ]
-    )
-    assert out.returncode == 2
+        )
+    assert out.returncode == 2, out.stderr[-3000:]
     assert "--continual.sampler='nonsense'" in out.stderr
     assert "Traceback" not in out.stderr
+    assert not (tmp_path / "x").exists()

@@ -20,6 +20,8 @@ import torch
 
 from lerobot_anchors import compat
 
+# Unit tier (the default): the compat shims on a tiny in-process policy; one test is integration.
+
 TINY = dict(
     device="cpu",
     push_to_hub=False,
@@ -246,6 +248,7 @@ def test_tracking_is_off_when_disabled_and_named_by_the_installed_version(tmp_pa
     compat.log_experiment_images(None, {"x": tmp_path / "x.png"}, step=0)
 
 
+@pytest.mark.integration  # wandb (LeRobot 0.6) starts its wandb-core service process
 def test_experiment_logger_logs_scalars_and_images_offline(tmp_path, monkeypatch):
     """The tracker the installed LeRobot would open, in its offline mode, takes scalars and a plot."""
     import matplotlib

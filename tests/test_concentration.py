@@ -1,6 +1,7 @@
 """Anchor concentration against an independent mining: on a constructed case it differs from the
 concentration against the mining that built the buffer (which is 1.0 by construction for a pure-anchor
-buffer); in a real run it is recorded in buffer_stats.json next to the building one."""
+buffer); in a real run it is recorded in buffer_stats.json next to the building one (integration: the tiny
+AnchorER run shared through ``support.anchor_tiny_run``)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import json
 
 import numpy as np
 import pytest
+from support import anchor_tiny_run
 
 from lerobot_anchors.anchors import mine_anchors
 from lerobot_anchors.eval.metrics import anchor_concentration, concentrations, top_anchor_overlap
@@ -68,11 +70,9 @@ def test_concentrations_without_a_mining_and_with_replay_counts():
     assert concentrations(np.zeros(0, dtype=int), past, scores, other)["anchor_concentration_independent"] is None
 
 
-@pytest.mark.slow
-def test_a_run_records_both_concentrations_in_buffer_stats(tiny_dataset, tmp_path_factory):
-    from anchors_run_helpers import anchor_run_dir
-
-    out = anchor_run_dir(tiny_dataset, tmp_path_factory)
+@pytest.mark.integration
+def test_a_run_records_both_concentrations_in_buffer_stats(tiny_dataset, session_cache):
+    out = anchor_tiny_run(session_cache, tiny_dataset)
     (tdir,) = sorted((out / "continual" / "tasks").glob("01_*"))
     stats = json.loads((tdir / "buffer_stats.json").read_text())
     assert stats["anchor_concentration"] is not None and stats["anchor_concentration_independent"] is not None

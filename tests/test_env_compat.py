@@ -1,6 +1,9 @@
 """Compatibility of the simulated suites: the third-party shims (``compat.py``, envs section), LeRobot's two
 env routes (0.6.1 ``create_envs``, 0.7 ``sim_settings`` + ``envhub``), the optional extras, and the language
-embedding through sentence-transformers. Runs against whichever LeRobot and MuJoCo are installed."""
+embedding through sentence-transformers. Runs against whichever LeRobot and MuJoCo are installed.
+
+Tiers: unit by default; the policy rollout and ``lerobot-train``'s ``main`` are integration; the check that
+registering imports no simulator needs a fresh interpreter (e2e)."""
 
 from __future__ import annotations
 
@@ -8,11 +11,11 @@ import base64
 import importlib.util
 import json
 import re
-import subprocess
 import sys
 
 import numpy as np
 import pytest
+from support import draccus_help_cached, run_main, run_python
 
 from lerobot_anchors import compat
 from lerobot_anchors.envs import conditioning
@@ -252,7 +255,7 @@ def envs_view_reset(module, kwargs: dict):
             g[0].close()
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_rollout_discovers_and_evaluates_tasks_through_make_env(fetch_dataset):
     """``eval/rollout.py`` on the installed LeRobot: task discovery (reset, then read the text) and a real
     evaluation of a (random) diffusion policy through ``eval_policy_all`` (~20-40 s)."""
@@ -328,6 +331,7 @@ def test_language_conditioning_without_its_extra_names_the_install_command(monke
     FetchGoalsEnv(conditioning="onehot")  # the default needs nothing more
 
 
+@pytest.mark.e2e
 def test_registering_the_env_types_imports_no_simulator():
     """The plugin registers both env types with every simulator missing; only using one asks for it."""
     code = (
@@ -340,24 +344,27 @@ def test_registering_the_env_types_imports_no_simulator():
         "from lerobot_anchors.envs.fetch_goals import FetchGoalsEnv\n"
         "try:\n    FetchGoalsEnv()\nexcept ImportError as e:\n    print('REFUSED', e)\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    out = run_python(code)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "REFUSED" in out.stdout and "[fetch]" in out.stdout
 
 
-def test_lerobot_train_without_the_extra_stops_before_any_work(tmp_path):
-    """The exit-code contract through LeRobot's own parser: non-zero, the install command, no output."""
-    code = (
-        "import sys\n"
-        "sys.modules['mujoco'] = None\n"
-        f"sys.argv = ['lerobot-train', '--env.type=fetch_goals', '--dataset.repo_id=local/none',"
-        f" '--policy.type=diffusion', '--policy.push_to_hub=false', '--output_dir={tmp_path / 'out'}']\n"
-        "from lerobot.scripts.lerobot_train import main\n"
-        "main()\n"
-    )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+@pytest.mark.integration
+def test_lerobot_train_without_the_extra_stops_before_any_work(tmp_path, monkeypatch):
+    """The exit-code contract through LeRobot's own parser: non-zero, the install command, no output.
+    In-process, with MuJoCo made unimportable for the call (as ``_block`` does for the tests above)."""
+    _block(monkeypatch, "mujoco")
+    with draccus_help_cached():
+        out = run_main(
+            "lerobot-train",
+            "--env.type=fetch_goals",
+            "--dataset.repo_id=local/none",
+            "--policy.type=diffusion",
+            "--policy.push_to_hub=false",
+            f"--output_dir={tmp_path / 'out'}",
+        )
     assert out.returncode != 0
-    assert "pip install 'lerobot_policy_anchors[fetch]'" in out.stderr
+    assert "pip install 'lerobot_policy_anchors[fetch]'" in out.stderr, out.stderr[-3000:]
     assert not (tmp_path / "out").exists()
 
 

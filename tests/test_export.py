@@ -28,6 +28,8 @@ from lerobot_anchors.data.export import (
 
 torch.set_num_threads(1)
 
+pytestmark = pytest.mark.unit  # pure functions and small in-process exports (tiny datasets, no run)
+
 FPS = 10
 # Diffusion defaults (n_obs_steps=2, horizon=16) at 10 fps.
 DELTA = {

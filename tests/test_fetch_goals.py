@@ -1,14 +1,16 @@
-"""fetch_goals: experts, hidden goals, LeRobot env type, conditioning (real MuJoCo, real LeRobot)."""
+"""fetch_goals: experts, hidden goals, LeRobot env type, conditioning (real MuJoCo, real LeRobot).
+
+Tiers: unit (in-process MuJoCo and LeRobot env objects), except the import-lightness check (a fresh
+interpreter) and the async vector env (LeRobot starts worker processes): e2e."""
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from support import run_python
 
 from lerobot_anchors import compat
 from lerobot_anchors.envs import conditioning
@@ -38,6 +40,7 @@ def final_success(info: dict):
     return info["is_success"] if SIM_SETTINGS else info["final_info"]["is_success"]
 
 
+@pytest.mark.e2e
 def test_import_is_light():
     """The plugin imports this module in every LeRobot command: no simulator import at module level."""
     code = (
@@ -45,7 +48,8 @@ def test_import_is_light():
         "bad = [k for k in ('mujoco', 'gymnasium_robotics', 'lerobot_anchors.envs.fetch_sim') if k in sys.modules]; "
         "assert not bad, bad; from lerobot_anchors.envs.common import SUITES; assert SUITES['fetch_goals'] is m.FetchGoalsSuite"
     )
-    subprocess.run([sys.executable, "-c", code], check=True)
+    out = run_python(code)
+    assert out.returncode == 0, out.stderr[-2000:]
 
 
 @pytest.fixture(scope="module")
@@ -219,7 +223,7 @@ def test_env_factories_pickle():
     env.close()
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_async_vector_env_in_workers():
     """The async path end to end through LeRobot's make_env (0.6.1: its lazy async env; 0.7: its worker
     processes; spawns 2 forkserver workers: ~10-25 s)."""

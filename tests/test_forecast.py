@@ -1,5 +1,6 @@
-"""The forgetting forecast: the pure function on planted cases, the mining report's forecast and step-2
-diagnostics in a real run, and the ``lerobot-anchors-forecast`` CLI on that run's checkpoint."""
+"""The forgetting forecast: the pure function on planted cases (unit), the mining report's forecast and
+step-2 diagnostics in a real run, and the ``lerobot-anchors-forecast`` CLI on that run's checkpoint
+(integration: the tiny AnchorER run shared through ``support.anchor_tiny_run``, the CLI in-process)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import TINY_TASKS, assert_clean_error, run_cli
+from support import TINY_TASKS, anchor_tiny_run, assert_clean_error, run_main
 
 from lerobot_anchors.anchors.forecast import FORECAST_METHOD, forecast_forgetting
 
@@ -59,14 +60,12 @@ def test_forecast_scales_with_the_conflict_and_handles_the_ablation():
 # ---- a real run: the report's forecast and step-2 diagnostics, then the CLI on its checkpoint --------
 
 
-@pytest.fixture(scope="module")
-def anchor_run(tiny_dataset, tmp_path_factory):
-    from anchors_run_helpers import anchor_run_dir
-
-    return anchor_run_dir(tiny_dataset, tmp_path_factory)
+@pytest.fixture
+def anchor_run(tiny_dataset, session_cache):
+    return anchor_tiny_run(session_cache, tiny_dataset)
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_mining_report_has_forecast_step2_and_positions(anchor_run):
     (report_path,) = sorted((anchor_run / "continual" / "tasks").glob("01_*/mining_report.json"))
     report = json.loads(report_path.read_text())
@@ -84,12 +83,12 @@ def test_mining_report_has_forecast_step2_and_positions(anchor_run):
     assert (report_path.parent / "step2_diagnostics.png").stat().st_size > 0
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_forecast_cli_reproduces_the_runs_report_from_its_checkpoint(anchor_run, tiny_dataset, tmp_path):
     repo_id, root = tiny_dataset
     (ckpt,) = sorted((anchor_run / "checkpoints").glob("task_00_*"))
     out = tmp_path / "fc.json"
-    r = run_cli(
+    r = run_main(
         "lerobot-anchors-forecast",
         f"--policy.path={ckpt / 'pretrained_model'}",
         f"--dataset.repo_id={repo_id}",

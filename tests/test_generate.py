@@ -1,4 +1,9 @@
-"""Dataset generation -> LeRobotDataset -> one DiffusionPolicy step -> LeRobot's eval_policy_all (all real)."""
+"""Dataset generation -> LeRobotDataset -> one DiffusionPolicy step -> LeRobot's eval_policy_all (all real).
+
+Tiers: unit, except the training + rollout and the SIGKILL-mid-generation test (a forked child of this
+process killed by a real SIGKILL, ``support.run_forked``): integration. The two-task dataset is generated
+once per session (``support.generated_dataset``).
+"""
 
 from __future__ import annotations
 
@@ -8,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from support import generated_dataset, run_forked
 
 from lerobot_anchors.cli.generate import main as generate_main
 from lerobot_anchors.data.generate import (
@@ -25,14 +31,12 @@ HOLD = 4
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory) -> tuple[Path, object]:
+def generated(session_cache) -> tuple[Path, object]:
+    """push_left + push_right, 3 expert demos each (read only: shared by the session)."""
     torch.set_num_threads(1)
-    root = tmp_path_factory.mktemp("gen") / "fetch_goals"
-    suite = FetchGoalsSuite(tasks=TASKS)
-    report = generate_dataset(
-        suite, TASKS, episodes_per_task=3, repo_id=REPO, root=root, seed=0, hold_steps=HOLD, progress=False
+    return generated_dataset(
+        session_cache, "fetch_goals", TASKS, episodes_per_task=3, repo_id=REPO, seed=0, hold_steps=HOLD
     )
-    return root, report
 
 
 def test_report_and_dataset_load(generated):
@@ -119,6 +123,7 @@ def test_cli(tmp_path, capsys):
     assert report["tasks"][0]["successes"] == 1 and report["vocabulary"] == ["push_left", "lift_center"]
 
 
+@pytest.mark.integration
 def test_train_one_step_and_eval_in_lerobot(generated):
     """A tiny DiffusionPolicy trained one step on the generated data rolls out through eval_policy_all."""
     from lerobot.datasets import LeRobotDataset
@@ -245,36 +250,36 @@ def test_sigterm_mid_generation_leaves_nothing(tmp_path, monkeypatch):
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_killed_generation_rerun_equals_uninterrupted(generated, tmp_path):
-    """SIGKILL the CLI mid-generation (no cleanup possible), rerun the same command: the same dataset."""
-    import signal
-    import subprocess
-    import time
+    """SIGKILL the CLI mid-generation (no cleanup possible), rerun the same command: the same dataset.
 
-    from conftest import cli_env, console_script
+    The CLI runs in a forked child (``run_forked``: a real process, none of this one's cleanup) that sends
+    itself SIGKILL once an episode's data is on disk in its partial folder."""
+    import os
+    import signal
 
     root = tmp_path / "fetch_goals"
-    proc = subprocess.Popen(
-        [str(console_script("lerobot-anchors-generate")), *GEN_ARGS, f"--root={root}"],
-        env=cli_env(),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.PIPE,
-        text=True,
+    partial_data = ".fetch_goals.partial-*/data/*/*.parquet"
+
+    def sigkill_once_data_is_written() -> None:  # runs in the child only
+        from lerobot.datasets import LeRobotDataset
+
+        original = LeRobotDataset.save_episode
+
+        def save_then_maybe_die(self, *args, **kwargs):
+            out = original(self, *args, **kwargs)
+            if list(tmp_path.glob(partial_data)):
+                os.kill(os.getpid(), signal.SIGKILL)
+            return out
+
+        LeRobotDataset.save_episode = save_then_maybe_die
+
+    res = run_forked(
+        "lerobot-anchors-generate", *GEN_ARGS, f"--root={root}", timeout=600, before=sigkill_once_data_is_written
     )
-    try:
-        deadline = time.monotonic() + 240
-        while not list(tmp_path.glob(".fetch_goals.partial-*/data/*/*.parquet")):
-            assert proc.poll() is None, (
-                f"generation ended before it could be killed: {proc.stderr.read()[-2000:]}"
-            )
-            assert time.monotonic() < deadline, "no episode was written within 240 s"
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=60)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    assert res.returncode == -signal.SIGKILL, f"generation was not killed mid-run: {res.stderr[-2000:]}"
+    assert list(tmp_path.glob(partial_data)), "the kill came before any episode was written"
     assert not root.exists(), "a killed generator must not leave a dataset at --root"
     assert len(list(tmp_path.glob(".fetch_goals.partial-*"))) == 1  # what SIGKILL leaves behind
 

@@ -4,7 +4,8 @@ The dry run is the GPU study's pipeline with tiny sizes: camera datasets generat
 ``lerobot-anchors-generate --video=true`` (one process per task), three continual runs side by side
 (sequential fine-tuning, RandER 1 %, AnchorER 1 %) with the ResNet-18 diffusion policy of ``jobs.GPU_POLICY``
 (narrow U-Net), evaluated in the camera env, and the results written. It has never run on a GPU
-(docs/gpu.md).
+(docs/gpu.md). The dry run is e2e (the script and its console scripts as processes); the other two are
+unit tests of the script's ``main`` and sizes, in-process.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import cli_env
+from support import cli_env
 
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "gpu_study.py"
 
@@ -28,22 +29,33 @@ def _run(*args: str, timeout: float) -> subprocess.CompletedProcess:
     )
 
 
-def test_gpu_study_without_cuda_fails_fast_in_one_line(tmp_path):
+@pytest.fixture()
+def gpu_study(monkeypatch):
+    """``benchmarks/gpu_study.py`` imported as a module (benchmarks/ is a folder of scripts)."""
+    monkeypatch.syspath_prepend(str(SCRIPT.parent))
+    import gpu_study
+
+    return gpu_study
+
+
+def test_gpu_study_without_cuda_fails_fast_in_one_line(tmp_path, gpu_study, capsys, monkeypatch):
     import torch
 
     if torch.cuda.is_available():
         pytest.skip("a CUDA device is present: the study would run")
-    res = _run(f"--out={tmp_path / 'out'}", timeout=120)
-    assert res.returncode == 2
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert lines == [lines[-1]] and "no CUDA device" in lines[-1] and "--dry_run" in lines[-1], res.stderr
+    import logging
+
+    monkeypatch.setattr(logging.getLogger(), "handlers", [logging.NullHandler()])  # main's basicConfig: a no-op
+    code = gpu_study.main([f"--out={tmp_path / 'out'}"])
+    err = capsys.readouterr().err
+    assert code == 2
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert lines == [lines[-1]] and "no CUDA device" in lines[-1] and "--dry_run" in lines[-1], err
     assert not (tmp_path / "out").exists()  # nothing generated or trained
 
 
-def test_gpu_study_sizes_use_the_gpu_policy():
+def test_gpu_study_sizes_use_the_gpu_policy(gpu_study):
     """The GPU mode is the paper's camera policy; the dry run changes only device, widths and sizes."""
-    sys.path.insert(0, str(SCRIPT.parent))
-    import gpu_study
     from jobs import GPU_POLICY
 
     flags = gpu_study.policy_flags(gpu_study.GPU_SIZES)
@@ -54,7 +66,7 @@ def test_gpu_study_sizes_use_the_gpu_policy():
     assert gpu_study.GPU_SIZES.crop < gpu_study.GPU_SIZES.image_size
 
 
-@pytest.mark.slow
+@pytest.mark.e2e
 def test_gpu_study_dry_run_end_to_end(tmp_path):
     res = _run("--dry_run", f"--out={tmp_path}", timeout=900)
     assert res.returncode == 0, res.stderr[-4000:]

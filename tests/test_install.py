@@ -92,6 +92,61 @@ def test_dry_run_check_flags_a_planned_reinstall(tmp_path, capsys):
     assert "would change: torch 2.14.1 -> 2.11.0" in capsys.readouterr().err
 
 
+def test_changes_the_lerobot_train_extra_makes_alone_are_allowed_and_listed(tmp_path, capsys):
+    """scripts/check_install.sh on a bare `pip install lerobot`: the plugin's core needs
+    lerobot[dataset,training], whose own dry run (in the same stock venv) may plan a change; only that exact
+    change (same package, same version) is allowed, and it is counted apart in the summary."""
+    cf = _check_freeze()
+    before = STOCK + "fsspec==2026.9.0\n"
+    after = before.replace("fsspec==2026.9.0", "fsspec==2026.2.0") + "datasets==4.8.5\n"
+    (tmp_path / "b.txt").write_text(before)
+    (tmp_path / "a.txt").write_text(after)
+    alone = {"install": [{"metadata": {"name": "fsspec", "version": "2026.2.0"}}, {"metadata": {"name": "datasets", "version": "4.8.5"}}]}
+    (tmp_path / "alone.json").write_text(json.dumps(alone))
+    args = ["compare", str(tmp_path / "b.txt"), str(tmp_path / "a.txt")]
+    assert cf.main(args) == 1  # without the measurement it is a change like any other
+    assert cf.main([*args, "--allowed", str(tmp_path / "alone.json"), "--summary", str(tmp_path / "s.json")]) == 0
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["changed"] == [] and summary["added"] == ["datasets"]
+    assert summary["allowed"] == ["changed by the LeRobot extra alone: fsspec 2026.9.0 -> 2026.2.0"]
+    assert summary["before"] == len(cf.parse_freeze(before))
+    # Another version than the extra alone plans, or a change it does not plan, still fails.
+    (tmp_path / "a2.txt").write_text(after.replace("fsspec==2026.2.0", "fsspec==2025.1.0").replace("torch==2.14.1", "torch==2.11.0"))
+    capsys.readouterr()
+    assert cf.main(["compare", str(tmp_path / "b.txt"), str(tmp_path / "a2.txt"), "--allowed", str(tmp_path / "alone.json")]) == 1
+    err = capsys.readouterr().err
+    assert "fsspec 2026.9.0 -> 2025.1.0 (the LeRobot extra alone plans 2026.2.0)" in err and "torch 2.14.1 -> 2.11.0" in err
+
+
+def test_core_requirements_carry_no_policy_familys_extra():
+    """The core is what every user needs: LeRobot with the extras lerobot-train needs and nothing a policy
+    family needs (LeRobot's `diffusion` extra brings diffusers, which caps huggingface-hub<2.0 and
+    downgraded a 0.7 SmolVLA user's hub 2.7.0 -> 1.33.0). The family extras are the plugin's own extras."""
+    import re
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    lerobot = [d for d in project["dependencies"] if re.match(r"lerobot\b", d)]
+    assert len(lerobot) == 1
+    extras = set(re.search(r"\[(.*?)\]", lerobot[0]).group(1).split(","))
+    assert extras == {"dataset", "training"}, lerobot
+    optional = project["optional-dependencies"]
+    assert optional["diffusion"] == ["lerobot[diffusion]>=0.6.1,<0.8"]
+    assert "diffusion" in re.search(r"\[(.*?)\]", optional["all"][0]).group(1).split(",")
+    from lerobot_anchors.adapters import adapter_spec
+
+    assert adapter_spec("diffusion").install_command() == "pip install 'lerobot_policy_anchors[diffusion]'"
+
+
+def test_check_install_recipes_cover_the_stock_setups():
+    """scripts/check_install.sh lists at least bare lerobot, lerobot[smolvla], lerobot[pi] and the test recipe."""
+    text = (REPO / "scripts" / "check_install.sh").read_text()
+    block = text[text.index("RECIPES=(") : text.index("\n)\n", text.index("RECIPES=("))]
+    recipes = {line.strip().strip('"').split("|")[0]: line.strip().strip('"').split("|")[1:3] for line in block.splitlines()[1:] if "|" in line}
+    assert recipes["bare"] == ["", "-"] and recipes["smolvla"] == ["smolvla", "fetch,language"]
+    assert recipes["pi"][0] == "pi" and recipes["diffusion"][0] == "dataset,training,diffusion"
+
+
 # ----------------------------------------------------------------------------------------------------
 # The built environment (stock LeRobot + the plugin wheel)
 # ----------------------------------------------------------------------------------------------------
@@ -110,6 +165,7 @@ def test_the_plugin_is_the_installed_wheel_not_the_source_tree():
     assert direct.get("url", "").endswith(".whl"), direct  # installed from the built wheel
 
 
+@pytest.mark.e2e  # runs `pip freeze`
 @built_venv
 def test_recorded_install_changed_nothing_that_stock_lerobot_installed():
     cf = _check_freeze()
@@ -136,6 +192,7 @@ def test_the_wheels_dry_run_touched_neither_lerobot_nor_torch():
     assert cf.dry_run_problems(cf.parse_freeze((PREFIX / "freeze-stock.txt").read_text()), report) == []
 
 
+@pytest.mark.e2e
 def test_discovery_from_outside_the_source_tree(tmp_path):
     """A fresh interpreter started elsewhere finds the plugin through its installed distribution."""
     code = (
@@ -156,6 +213,7 @@ def test_discovery_from_outside_the_source_tree(tmp_path):
         assert "site-packages" in where, where
 
 
+@pytest.mark.e2e
 def test_lerobot_train_help_from_the_installed_console_script(tmp_path):
     out = _run([str(BIN / "lerobot-train"), "--help"], cwd=tmp_path)
     assert out.returncode == 0, out.stderr[-2000:]

@@ -1,22 +1,22 @@
 """``--continual.sampler=joint``: one policy on every task's data, the same total steps, evaluated on every
-task, a one-row success matrix and metrics that say it is the joint reference; killed mid-run it resumes."""
+task, a one-row success matrix and metrics that say it is the joint reference; killed mid-run it resumes.
+
+The kill is a real one (``os._exit`` from the fault hook) of a forked child of this process
+(``support.run_forked``: integration tier, no interpreter start); the resume runs in-process.
+"""
 
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_POLICY
+from support import TINY_POLICY, cli_env, run_forked, run_main
 
 from lerobot_anchors.samplers.registry import get_strategy, strategy_names
+from lerobot_anchors.train.state import CRASH_ENV
 
-BIN = Path(sys.executable).parent
-ENV = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled", "MUJOCO_GL": "egl"}
 SHORT = ["push_left", "push_right", "push_far"]  # the env must know every task of the dataset (its conditioning)
 TASKS = ["push the block to the left", "push the block to the right"]
 
@@ -31,7 +31,6 @@ def test_joint_is_a_registered_strategy_without_a_buffer():
 def joint_args(dataset, out: Path, *extra: str) -> list[str]:
     repo_id, root = dataset
     return [
-        str(BIN / "lerobot-continual-train"),
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
         *TINY_POLICY,
@@ -55,16 +54,18 @@ def _read(path: Path):
     return json.loads(path.read_text())
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_joint_run_writes_one_row_and_resumes_after_a_kill(fetch_dataset, tmp_path):
+    import lerobot_anchors.train.loop  # noqa: F401 - imported before the fork: the child and the resume share it
+
     out = tmp_path / "joint"
     args = joint_args(fetch_dataset, out)
     # killed after global step 4 of 6 (its checkpoint written) ...
-    r1 = subprocess.run(args, capture_output=True, text=True, env={**ENV, "LEROBOT_ANCHORS_CRASH_AT": "step:4"})
+    r1 = run_forked("lerobot-continual-train", *args, env=cli_env(**{CRASH_ENV: "step:4"}))
     assert r1.returncode == 17, r1.stderr[-3000:]
     assert _read(out / "continual" / "state.json")["trained"] == [False, False]
     # ... and resumed to the end.
-    r2 = subprocess.run([*args, "--resume=true"], capture_output=True, text=True, env=ENV)
+    r2 = run_main("lerobot-continual-train", *args, "--resume=true", env=cli_env(**{CRASH_ENV: None}))
     assert r2.returncode == 0, r2.stderr[-4000:]
     assert "Resumed weights" in r2.stderr
     cdir = out / "continual"

@@ -1,17 +1,19 @@
 """``metaworld_pairs``: MetaWorld v3 opposite pairs from shared intermediate states, with LeRobot plumbing.
 
 Real MetaWorld/MuJoCo physics and real LeRobot objects throughout; small episode counts keep it fast.
+Tiers: unit by default; the expert sweeps, the training and the LeRobot rollouts are integration (their
+datasets shared per session through ``session_cache``); the import-lightness check needs a fresh
+interpreter (e2e).
 """
 
 from __future__ import annotations
 
 import os
 
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-
 import gymnasium as gym
 import numpy as np
 import pytest
+from support import generated_by_cli, generated_dataset, run_python
 
 from lerobot_anchors import compat
 from lerobot_anchors.envs import metaworld_pairs as mp
@@ -71,6 +73,7 @@ def run_episode(suite, env, seed: int, policy: str = "expert", max_steps: int | 
     return bool(info["is_success"]), steps
 
 
+@pytest.mark.integration
 def test_every_default_task_expert_succeeds_from_mid_states(suite):
     assert suite.task_names() == list(scenes.DEFAULT_TASKS)
     for task in suite.task_names():
@@ -211,7 +214,8 @@ def test_language_conditioning_appends_the_instruction_embedding():
     assert abs(np.linalg.norm(ca) - 1) < 1e-4 and 0.3 < float(ca @ cb) < 0.999
 
 
-def test_generated_pair_dataset_trains_diffusion_and_evaluates_through_lerobot(tmp_path):
+@pytest.mark.integration
+def test_generated_pair_dataset_trains_diffusion_and_evaluates_through_lerobot(session_cache):
     import torch
     from lerobot.configs.types import PipelineFeatureType
     from lerobot.datasets import LeRobotDataset
@@ -222,20 +226,11 @@ def test_generated_pair_dataset_trains_diffusion_and_evaluates_through_lerobot(t
     from lerobot.processor import PolicyProcessorPipeline, ProcessorStep, TransitionKey
     from lerobot.scripts.lerobot_eval import eval_policy_all
 
-    from lerobot_anchors.data.generate import generate_dataset
-
     torch.set_num_threads(1)
     torch.manual_seed(0)
     tasks = PAIR.split(",")
-    suite = make_suite("metaworld_pairs", tasks=tasks)
-    report = generate_dataset(
-        suite,
-        tasks,
-        episodes_per_task=3,
-        repo_id="local/mw_pair",
-        root=tmp_path / "ds",
-        seed=0,
-        progress=False,
+    root, report = generated_dataset(
+        session_cache, "metaworld_pairs", tasks, episodes_per_task=3, repo_id="local/mw_pair", seed=0
     )
     assert report.complete and [t.successes for t in report.tasks] == [3, 3]
 
@@ -243,10 +238,10 @@ def test_generated_pair_dataset_trains_diffusion_and_evaluates_through_lerobot(t
         n_obs_steps=2, horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(16, 32),
         diffusion_step_embed_dim=16, num_inference_steps=3, noise_scheduler_type="DDIM", device="cpu",
     )  # fmt: skip
-    meta = LeRobotDataset("local/mw_pair", root=tmp_path / "ds", video_backend="pyav").meta
+    meta = LeRobotDataset("local/mw_pair", root=root, video_backend="pyav").meta
     ds = LeRobotDataset(
         "local/mw_pair",
-        root=tmp_path / "ds",
+        root=root,
         video_backend="pyav",
         delta_timestamps=resolve_delta_timestamps(cfg, meta),
     )
@@ -340,7 +335,8 @@ def test_headless_machine_gets_an_offscreen_gl_backend(monkeypatch, caplog):
     assert choose_headless_gl() is None and "MUJOCO_GL" not in os.environ  # GLFW has a display
 
 
-def test_camera_mode_writes_lerobot_video_that_a_continual_replay_trains_on(tmp_path, capsys):
+@pytest.mark.integration
+def test_camera_mode_writes_lerobot_video_that_a_continual_replay_trains_on(session_cache):
     """``lerobot-anchors-generate --video=true`` in camera mode: the MuJoCo frames go through LeRobot's writer
     and encoder as MP4 (like ``lerobot-record``), read back with ``LeRobotDataset``, and a continual replay
     (the CLI's data path: the video decoded once into the cache) trains a camera diffusion policy on it."""
@@ -352,19 +348,17 @@ def test_camera_mode_writes_lerobot_video_that_a_continual_replay_trains_on(tmp_
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
     from lerobot_anchors.api import ContinualReplay
-    from lerobot_anchors.cli.generate import main as generate_main
     from lerobot_anchors.data.generate import load_report
 
     torch.set_num_threads(1)
-    root, repo = tmp_path / "mw_video", "local/mw_video"
+    repo = "local/mw_video"
     options = {"obs_type": "pixels_agent_pos", "render_size": 32}
-    try:
-        code = generate_main([
-            "--suite=metaworld_pairs", f"--tasks=[{PAIR}]", "--episodes_per_task=1", f"--repo_id={repo}",
-            f"--root={root}", f"--suite_options={json.dumps(options)}", "--video=true", "--progress=false",
-        ])  # fmt: skip
-    finally:
-        err = capsys.readouterr().err
+    root, res = generated_by_cli(
+        session_cache,
+        "--suite=metaworld_pairs", f"--tasks=[{PAIR}]", "--episodes_per_task=1", f"--repo_id={repo}",
+        f"--suite_options={json.dumps(options)}", "--video=true", "--progress=false",
+    )  # fmt: skip
+    code, err = res.returncode, res.stderr
     if code != 0 and "MuJoCo could not render" in err:
         pytest.skip(f"no OpenGL backend on this machine: {err[-300:]}")
     assert code == 0, err[-3000:]
@@ -443,6 +437,7 @@ def make_expert_policy(by_task: dict[str, gym.vector.VectorEnv]):
     return ExpertPolicy(DiffusionConfig(device="cpu"))
 
 
+@pytest.mark.integration
 def test_lerobot_eval_counts_expert_successes_per_task():
     """Success travels env -> VectorEnv info -> LeRobot's rollout -> ``eval_policy_all`` per-task results."""
     from lerobot.envs.factory import make_env
@@ -468,16 +463,14 @@ def test_lerobot_eval_counts_expert_successes_per_task():
     assert out["overall"]["pc_success"] == 100.0
 
 
+@pytest.mark.e2e
 def test_module_import_is_light():
     """Imported by every LeRobot command through the plugin: MetaWorld/MuJoCo load only when envs are built."""
-    import subprocess
-    import sys
-
     code = (
         "import sys, lerobot_anchors.envs.metaworld_pairs as m\n"
         "m.MetaWorldPairsEnv(); m.MetaWorldPairsSuite().features()\n"
         "print(sorted(k for k in ('metaworld', 'mujoco') if k in sys.modules))\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    out = run_python(code)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "[]"

@@ -8,26 +8,32 @@
   :mod:`lerobot_anchors.api`) from the CLI's task-0 checkpoint and checks that it builds the CLI's buffer
   manifest and replays the CLI's frames, over LeRobot's own dataset items; its camera version does the
   same on the video dataset of the worked example (the API's video cache, stats and image transforms).
+
+Integration tier, in-process: the CLI runs are ``run_main`` calls trained once per session
+(``support.continual_run``); the low-dim CLI run is the tiny AnchorER run that tests/test_forecast.py and
+tests/test_concentration.py read (``support.anchor_tiny_run``). The API's refusals are unit tests.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_POLICY, TINY_TASKS, cli_env, make_lowdim_dataset
+from support import (
+    TINY_POLICY,
+    TINY_TASKS,
+    anchor_tiny_run,
+    anchor_tiny_run_flags,
+    continual_run,
+    generated_by_cli,
+)
 
 from lerobot_anchors.samplers import BufferManifest
 
-pytestmark = pytest.mark.slow  # real datasets, policies and CLI subprocesses
-
-BIN = Path(sys.executable).parent
 REPO = Path(__file__).resolve().parents[1]
 
 # The generator's camera mode: the camera as MP4 video through LeRobot's writer (what lerobot-record writes).
@@ -47,48 +53,45 @@ TINY_CAMERA_POLICY = [
 CAMERA_RUN = {"seed": 3, "budget": 0.3, "k": 3, "steps_per_task": 2, "batch_size": 4}
 
 
-def _run(*cmd: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    return subprocess.run(list(cmd), env=cli_env(), capture_output=True, text=True, timeout=timeout)
-
-
 def _read(path: Path):
     return json.loads(path.read_text())
 
 
-@pytest.fixture(scope="module")
-def camera_run(tmp_path_factory):
+@pytest.fixture
+def camera_run(session_cache):
     """The docs' worked example at tiny sizes: a generated camera (video) dataset and a two-task ``anchor``
-    run on it with no ``--env.*`` and evaluation off. Returns (dataset root, tasks, run dir, CLI result)."""
-    from lerobot_anchors.cli.generate import main as generate_main
-
-    base = tmp_path_factory.mktemp("own_data")
-    data = base / "my_robot_data"
-    assert generate_main([
-        "--suite=fetch_goals", f"--tasks=[{','.join(CAMERA_TASKS)}]", "--episodes_per_task=3",
-        f"--repo_id={CAMERA_REPO}", f"--root={data}", f"--suite_options={json.dumps(CAMERA_SUITE_OPTIONS)}",
-        "--video=true", "--hold_steps=2", "--progress=false",
-    ]) == 0
+    run on it through ``lerobot-train`` with no ``--env.*`` and evaluation off, both built once per
+    session (read only). Returns (dataset root, tasks, run dir, CLI result)."""
     from lerobot.datasets import LeRobotDatasetMetadata
 
+    data, gen = generated_by_cli(
+        session_cache,
+        "--suite=fetch_goals", f"--tasks=[{','.join(CAMERA_TASKS)}]", "--episodes_per_task=3",
+        f"--repo_id={CAMERA_REPO}", f"--suite_options={json.dumps(CAMERA_SUITE_OPTIONS)}",
+        "--video=true", "--hold_steps=2", "--progress=false",
+    )  # fmt: skip
+    assert gen.returncode == 0, gen.stderr[-3000:]
     tasks = list(LeRobotDatasetMetadata(CAMERA_REPO, root=data).tasks.index)
-    out = base / "run"
-    res = _run(
-        str(BIN / "lerobot-train"),
-        f"--dataset.repo_id={CAMERA_REPO}", f"--dataset.root={data}", "--dataset.use_imagenet_stats=false",
-        *TINY_CAMERA_POLICY,
-        "--continual.sampler=anchor",
-        f"--continual.tasks=[{','.join(tasks)}]",
-        "--continual.eval.enable=false",
-        "--continual.heldout_episodes=1",
-        f"--continual.buffer.budget={CAMERA_RUN['budget']}",
-        f"--continual.miner.k={CAMERA_RUN['k']}",
-        f"--continual.steps_per_task={CAMERA_RUN['steps_per_task']}",
-        f"--batch_size={CAMERA_RUN['batch_size']}", "--log_freq=0", f"--seed={CAMERA_RUN['seed']}",
-        f"--output_dir={out}",
+    out, res = continual_run(
+        session_cache,
+        [
+            f"--dataset.repo_id={CAMERA_REPO}", f"--dataset.root={data}", "--dataset.use_imagenet_stats=false",
+            *TINY_CAMERA_POLICY,
+            "--continual.sampler=anchor",
+            f"--continual.tasks=[{','.join(tasks)}]",
+            "--continual.eval.enable=false",
+            "--continual.heldout_episodes=1",
+            f"--continual.buffer.budget={CAMERA_RUN['budget']}",
+            f"--continual.miner.k={CAMERA_RUN['k']}",
+            f"--continual.steps_per_task={CAMERA_RUN['steps_per_task']}",
+            f"--batch_size={CAMERA_RUN['batch_size']}", "--log_freq=0", f"--seed={CAMERA_RUN['seed']}",
+        ],
+        script="lerobot-train",
     )  # fmt: skip
     return data, tasks, out, res
 
 
+@pytest.mark.integration
 def test_own_data_workflow_on_a_camera_dataset_without_env(camera_run, tmp_path, capsys):
     from lerobot.datasets import LeRobotDatasetMetadata
 
@@ -151,26 +154,22 @@ def _import_example():
     return module
 
 
-def test_own_loop_example_matches_the_cli(tmp_path):
-    data = tmp_path / "tiny"
-    make_lowdim_dataset(data, "local/tiny_own", episodes_per_task=3, length=24)
+@pytest.mark.integration
+def test_own_loop_example_matches_the_cli(tiny_dataset, session_cache, tmp_path):
+    repo_id, data = tiny_dataset
     tasks = TINY_TASKS[:2]
-    shared = ["--budget=0.3", "--seed=7", "--batch_size=8", "--steps_per_task=3"]
-    cli = tmp_path / "cli"
-    res = _run(
-        str(BIN / "lerobot-train"),
-        "--dataset.repo_id=local/tiny_own", f"--dataset.root={data}", *TINY_POLICY,
-        "--continual.sampler=anchor", f"--continual.tasks=[{','.join(tasks)}]", "--continual.eval.enable=false",
-        "--continual.buffer.budget=0.3", "--continual.miner.k=3", "--continual.steps_per_task=3",
-        "--batch_size=8", "--log_freq=0", "--seed=7", f"--output_dir={cli}",
-    )
-    assert res.returncode == 0, res.stderr[-4000:]
+    flags = anchor_tiny_run_flags(tiny_dataset)  # the CLI run the example is compared with
+    for flag in ("--continual.buffer.budget=0.3", "--continual.miner.k=3", "--seed=7", "--batch_size=8",
+                 "--continual.steps_per_task=4", f"--continual.tasks=[{','.join(tasks)}]"):
+        assert flag in flags  # the example below runs with the same settings
+    shared = ["--budget=0.3", "--seed=7", "--batch_size=8", "--steps_per_task=4"]
+    cli = anchor_tiny_run(session_cache, tiny_dataset)
     task0 = next((cli / "checkpoints").glob("task_00_*")) / "pretrained_model"
 
     own = tmp_path / "own"
     example = _import_example()
     assert example.main([
-        f"--dataset=local/tiny_own@{data}", f"--tasks={'|'.join(tasks)}", f"--policy_path={task0}",
+        f"--dataset={repo_id}@{data}", f"--tasks={'|'.join(tasks)}", f"--policy_path={task0}",
         "--first_task=1", "--sampler=anchor", "--miner_k=3", f"--output_dir={own}", *shared,
     ]) == 0
 
@@ -180,9 +179,9 @@ def test_own_loop_example_matches_the_cli(tmp_path):
     assert len(theirs) > 0 and "anchor" in set(theirs.reasons.tolist())
     assert ours.equals(theirs)  # same frames, reasons, anchor scores, from pi^0 and the same seed
     record = _read(own_dir / "own_loop.json")
-    counts = _read(cli_dir / "replay_counts.json")  # what the CLI's 3 batches replayed
+    counts = _read(cli_dir / "replay_counts.json")  # what the CLI's 4 batches replayed
     assert record["replay_counts"] == {"indices": counts["indices"], "counts": counts["counts"]}
-    assert sum(counts["counts"]) == 3 * 4  # 3 batches x round(0.5 * 8)
+    assert sum(counts["counts"]) == 4 * 4  # 4 batches x round(0.5 * 8)
     assert all(np.isfinite(record["losses"])) and set(record["heldout_losses"]) == set(tasks)
     assert any((own / "checkpoints").glob("task_01_*/pretrained_model/model.safetensors"))
 
@@ -194,13 +193,13 @@ def test_own_loop_example_matches_the_cli(tmp_path):
     from lerobot_anchors.api import ContinualReplay
 
     with ContinualReplay(
-        str(task0), [f"local/tiny_own@{data}"], tasks=tasks, sampler="anchor", budget=0.3, seed=7, miner={"k": 3},
+        str(task0), [f"{repo_id}@{data}"], tasks=tasks, sampler="anchor", budget=0.3, seed=7, miner={"k": 3},
     ) as replay:  # (the CLI's manifest passed in: the example above already checked the mining)
         batch = next(iter(replay.dataloader(1, batch_size=8, num_batches=3, manifest=theirs)))
         assert batch["index"].tolist() == record["first_batches"][0]
         first = batch["index"].tolist()
         assert set(first[:4]) <= set(replay.frames(1).train.tolist()) and set(first[4:]) <= set(theirs.indices.tolist())
-        ds = LeRobotDataset("local/tiny_own", root=data, delta_timestamps=resolve_delta_timestamps(
+        ds = LeRobotDataset(repo_id, root=data, delta_timestamps=resolve_delta_timestamps(
             replay.policy.config, replay.data.datasets[0].meta))
         want = default_collate([ds[i] for i in first])
         for key, value in want.items():
@@ -209,6 +208,7 @@ def test_own_loop_example_matches_the_cli(tmp_path):
         assert batch["task"] == want["task"]
 
 
+@pytest.mark.integration
 def test_own_loop_example_matches_the_cli_on_a_camera_video_dataset(camera_run, tmp_path):
     """The same equivalence on the camera run: the API reads its data as the CLI does
     (``build_training_data``: video decoded once into the in-memory cache), so the example mines the CLI's

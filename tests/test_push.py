@@ -1,240 +1,27 @@
 """Push an exported buffer with LeRobot's own ``push_to_hub`` to a loopback fake hub, and load it back.
 
-The fake hub (stdlib ``http.server`` on 127.0.0.1, a free port) implements the calls huggingface_hub 1.x
-makes for ``LeRobotDataset.push_to_hub`` (found by logging every request): ``POST /api/repos/create``,
-``POST /api/{type}s/{repo}/preupload/{rev}`` (we answer "regular" so file bytes come inline in the
-commit), ``POST .../commit/{rev}`` (ndjson), ``POST /api/validate-yaml`` (card check), ``POST .../branch``,
-``DELETE``/``POST .../tag``; and, to load back, ``GET .../refs``, ``GET .../revision/{rev}``, ``GET .../tree/{rev}`` and
-``GET|HEAD /datasets/{repo}/resolve/{rev}/{path}``.
-
-The CLI runs in a subprocess with ``HF_ENDPOINT`` pointing at the fake hub. ``RepoCard.validate`` posts
-to a hard-coded ``https://huggingface.co/api/validate-yaml``; the subprocess's driver routes that host
-to the fake hub through huggingface_hub's ``set_client_factory``, and points every proxy variable at a
-closed loopback port, so nothing ever leaves 127.0.0.1.
+The fake hub and the routing of huggingface_hub to it are ``tests/hub_support.py``. The hub CLI as a real
+process (``lerobot-anchors-buffer`` from a driver that routes the hub first) is the e2e test; the failure
+and retry cases run the same ``main()`` in a forked child of the test process (``run_hub_forked``, the
+integration tier: a real process pointed at the hub, no interpreter start); flag validation and the last
+guard against local paths are in-process (unit).
 """
 
 from __future__ import annotations
 
-import base64
 import hashlib
-import http.server
 import json
 import os
-import subprocess
-import sys
-import textwrap
-import threading
-import urllib.parse
 from pathlib import Path
-
-os.environ.setdefault("OMP_NUM_THREADS", "1")
-os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import numpy as np
 import pytest
+from hub_support import HUB_TOKEN, FakeHub, machine_markers, run_hub_cli, run_hub_forked
 
 from lerobot_anchors.data.export import LOCAL_PROVENANCE_FILE, export_buffer, files_to_upload
 
 REPO = "me/anchors_push"
-SHA = "0123456789abcdef0123456789abcdef01234567"
-
-
-def _git_oid(data: bytes) -> str:
-    """Git blob id, what the hub reports as a regular file's ``oid`` / ``ETag``."""
-    return hashlib.sha1(b"blob %d\0" % len(data) + data).hexdigest()
-
-
-class FakeHub:
-    """A minimal in-memory Hugging Face Hub on 127.0.0.1. ``fail`` maps an endpoint kind to a status."""
-
-    def __init__(self, fail: dict[str, int] | None = None):
-        self.fail = dict(fail or {})
-        self.requests: list[tuple[str, str]] = []
-        self.created: list[dict] = []
-        self.commits: list[dict] = []
-        self.files: dict[str, bytes] = {}
-        self.tags: dict[str, str] = {}
-        self.branches: list[tuple[str, dict]] = []
-        self.unknown: list[tuple[str, str]] = []
-        hub = self
-
-        class Handler(http.server.BaseHTTPRequestHandler):
-            protocol_version = "HTTP/1.1"
-
-            def log_message(self, *args):  # keep pytest output clean
-                pass
-
-            def _send(self, code: int, body: bytes = b"", ctype="application/json", headers=None):
-                self.send_response(code)
-                self.send_header("Content-Type", ctype)
-                self.send_header("Content-Length", str(len(body)))
-                for k, v in (headers or {}).items():
-                    self.send_header(k, v)
-                self.end_headers()
-                if self.command != "HEAD":
-                    self.wfile.write(body)
-
-            def _json(self, code: int, obj, headers=None):
-                self._send(code, json.dumps(obj).encode(), headers=headers)
-
-            def _handle(self):
-                n = int(self.headers.get("Content-Length") or 0)
-                body = self.rfile.read(n) if n else b""
-                path = urllib.parse.unquote(urllib.parse.urlsplit(self.path).path)
-                hub.requests.append((self.command, path))
-                kind = hub._kind(self.command, path)
-                if kind in hub.fail:
-                    msg = f"fake hub refuses {kind}"
-                    return self._json(hub.fail[kind], {"error": msg}, headers={"X-Error-Message": msg})
-                return hub._route(self, kind, path, body)
-
-            do_GET = do_POST = do_PUT = do_DELETE = do_HEAD = _handle
-
-        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.port = self.server.server_address[1]
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
-
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.server.shutdown()
-        self.server.server_close()
-
-    @staticmethod
-    def _kind(method: str, path: str) -> str:
-        if path == "/api/repos/create":
-            return "create"
-        if path == "/api/validate-yaml":
-            return "validate"
-        for kind in ("preupload", "commit", "branch", "tag", "refs", "revision", "tree", "resolve"):
-            if f"/{kind}/" in path or path.endswith(f"/{kind}"):
-                return kind
-        return "other"
-
-    def _route(self, h, kind: str, path: str, body: bytes):
-        if kind == "create":
-            payload = json.loads(body)
-            self.created.append(payload)
-            full = f"{payload.get('organization')}/{payload['name']}"
-            return h._json(200, {"url": f"{self.url}/datasets/{full}", "name": full})
-        if kind == "validate":
-            return h._json(200, {})
-        if kind == "preupload":
-            files = json.loads(body)["files"]
-            modes = [{"path": f["path"], "uploadMode": "regular", "shouldIgnore": False} for f in files]
-            return h._json(200, {"files": modes, "commitOid": SHA})
-        if kind == "commit":
-            repo = path.split("/api/datasets/", 1)[1].split("/commit/", 1)[0]
-            lines = [json.loads(line) for line in body.decode().splitlines() if line.strip()]
-            header = next(x["value"] for x in lines if x["key"] == "header")
-            paths = []
-            for item in lines:
-                if item["key"] == "file":
-                    value = item["value"]
-                    self.files[value["path"]] = base64.b64decode(value["content"])
-                    paths.append(value["path"])
-                elif item["key"] != "header":
-                    self.unknown.append(("commit-item", item["key"]))
-            self.commits.append({"summary": header.get("summary"), "paths": paths, "path": path})
-            url = f"{self.url}/datasets/{repo}/commit/{SHA}"
-            return h._json(200, {"commitOid": SHA, "commitUrl": url, "pullRequestUrl": None})
-        if kind == "branch":
-            self.branches.append((path, json.loads(body or b"{}")))
-            return h._json(200, {})
-        if kind == "tag":
-            tag = path.rsplit("/", 1)[1]
-            if h.command == "DELETE":
-                if tag not in self.tags:
-                    return h._json(404, {"error": "not found"}, headers={"X-Error-Code": "RevisionNotFound"})
-                del self.tags[tag]
-                return h._json(200, {})
-            self.tags[json.loads(body)["tag"]] = tag
-            return h._json(200, {})
-        if kind == "refs":
-            ref = {"name": "main", "ref": "refs/heads/main", "targetCommit": SHA}
-            tags = [{"name": t, "ref": f"refs/tags/{t}", "targetCommit": SHA} for t in self.tags]
-            return h._json(200, {"branches": [ref], "tags": tags, "converts": []})
-        if kind == "revision":
-            repo = path.split("/api/datasets/", 1)[1].split("/revision/", 1)[0]
-            siblings = [{"rfilename": p, "size": len(b)} for p, b in sorted(self.files.items())]
-            return h._json(200, {"id": repo, "sha": SHA, "siblings": siblings, "private": True})
-        if kind == "tree":
-            entries = [
-                {"type": "file", "path": p, "size": len(b), "oid": _git_oid(b)}
-                for p, b in sorted(self.files.items())
-            ]
-            return h._json(200, entries)
-        if kind == "resolve":
-            rel = path.split("/resolve/", 1)[1].split("/", 1)[1]
-            if rel not in self.files:
-                return h._json(404, {"error": "entry not found"}, headers={"X-Error-Code": "EntryNotFound"})
-            data = self.files[rel]
-            headers = {"X-Repo-Commit": SHA, "ETag": f'"{_git_oid(data)}"'}
-            return h._send(200, data, ctype="application/octet-stream", headers=headers)
-        self.unknown.append((h.command, path))
-        return h._json(404, {"error": f"fake hub has no route for {h.command} {path}"})
-
-
-DRIVER = textwrap.dedent(
-    """
-    import os, sys
-    import httpx
-    from huggingface_hub.utils import _http
-
-    PORT = int(os.environ["FAKE_HUB_PORT"])
-
-    class Loopback(httpx.BaseTransport):
-        # RepoCard.validate() posts to a hard-coded https://huggingface.co: serve it from the fake hub.
-        def __init__(self):
-            self.inner = httpx.HTTPTransport()
-
-        def handle_request(self, request):
-            request.url = request.url.copy_with(scheme="http", host="127.0.0.1", port=PORT)
-            return self.inner.handle_request(request)
-
-    def factory():
-        return httpx.Client(
-            event_hooks={"request": [_http.hf_request_event_hook]},
-            follow_redirects=True,
-            timeout=30,
-            mounts={"https://huggingface.co": Loopback()},
-        )
-
-    _http.set_client_factory(factory)
-    from lerobot_anchors.cli.buffer import main
-
-    sys.exit(main(sys.argv[1:]))
-    """
-)
-
-
-def _run_cli(tmp_path: Path, hub: FakeHub, *args: str, timeout: float = 120) -> subprocess.CompletedProcess:
-    driver = tmp_path / "driver.py"
-    driver.write_text(DRIVER)
-    dead = "http://127.0.0.1:9"  # discard port: anything that escapes the mounts fails locally
-    env = {
-        **os.environ,
-        "HF_ENDPOINT": hub.url,
-        "HF_TOKEN": "hf_fake_token_for_tests",
-        "HF_HUB_DISABLE_TELEMETRY": "1",
-        "HF_HUB_DISABLE_XET": "1",
-        "HF_HOME": str(tmp_path / "hf_home"),
-        "HF_LEROBOT_HOME": str(tmp_path / "lerobot_home"),
-        "FAKE_HUB_PORT": str(hub.port),
-        "HTTPS_PROXY": dead,
-        "HTTP_PROXY": dead,
-        "ALL_PROXY": dead,
-        "NO_PROXY": "127.0.0.1,localhost",
-        "OMP_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1",
-    }
-    env.pop("HF_HUB_OFFLINE", None)
-    return subprocess.run(
-        [sys.executable, str(driver), *args], env=env, capture_output=True, text=True, timeout=timeout
-    )
+BUFFER_CLI = "lerobot-anchors-buffer"
 
 
 def _tree_digest(root: Path) -> dict[str, str]:
@@ -278,12 +65,15 @@ def export_root(tmp_path_factory) -> Path:
     return root
 
 
+@pytest.mark.e2e
 def test_push_uploads_dataset_card_and_provenance_then_loads_back(tmp_path, export_root):
+    """The hub CLI as users run it: a real ``lerobot-anchors-buffer`` process against the loopback hub."""
     before = _tree_digest(export_root)
     with FakeHub() as hub:
-        res = _run_cli(
+        res = run_hub_cli(
             tmp_path,
             hub,
+            BUFFER_CLI,
             "--action=push",
             f"--root={export_root}",
             f"--repo_id={REPO}",
@@ -334,7 +124,7 @@ def test_push_uploads_dataset_card_and_provenance_then_loads_back(tmp_path, expo
 
         # Load back from the (fake) hub into a fresh folder, through LeRobotDataset's own download.
         dl = tmp_path / "download"
-        res = _run_cli(tmp_path, hub, "--action=inspect", f"--source={REPO}", f"--root={dl}")
+        res = run_hub_cli(tmp_path, hub, BUFFER_CLI, "--action=inspect", f"--source={REPO}", f"--root={dl}")
         assert res.returncode == 0, res.stderr[-3000:]
         summary = json.loads(res.stdout)
         assert summary["selected_frames"] == 5
@@ -349,11 +139,14 @@ def test_push_uploads_dataset_card_and_provenance_then_loads_back(tmp_path, expo
     assert _tree_digest(export_root) == before
 
 
+@pytest.mark.integration
 @pytest.mark.parametrize(("kind", "status"), [("preupload", 403), ("create", 500)])
 def test_failed_push_names_repo_and_http_error_and_keeps_export(tmp_path, export_root, kind, status):
     before = _tree_digest(export_root)
     with FakeHub(fail={kind: status}) as hub:
-        res = _run_cli(tmp_path, hub, "--action=push", f"--root={export_root}", f"--repo_id={REPO}")
+        res = run_hub_forked(
+            tmp_path, hub, BUFFER_CLI, "--action=push", f"--root={export_root}", f"--repo_id={REPO}"
+        )
     assert res.returncode == 1, (res.stdout, res.stderr[-3000:])
     err = res.stderr
     assert f"'{REPO}'" in err
@@ -444,16 +237,7 @@ def cli_export(tmp_path_factory):
     return root, base
 
 
-def _machine_markers(*extra: Path) -> list[str]:
-    import getpass
-    import tempfile
-
-    markers = {os.getcwd(), os.path.expanduser("~"), tempfile.gettempdir(), *(str(p) for p in extra)}
-    user = getpass.getuser()
-    markers |= {f"/{user}/", f"-of-{user}", f"\\{user}\\"}  # the user name inside any path
-    return sorted(m for m in markers if len(m) > 1)
-
-
+@pytest.mark.integration
 def test_pushed_files_carry_no_local_path_and_a_failed_push_is_retried(tmp_path, cli_export):
     root, base = cli_export
     # Locally the facts are kept: the local-only file knows every path.
@@ -461,11 +245,11 @@ def test_pushed_files_carry_no_local_path_and_a_failed_push_is_retried(tmp_path,
     assert local["run_dir"] == str((base / "outputs/run").resolve())
     assert local["sources"][0]["root"] == str((base / "datasets/src").resolve())
     with FakeHub(fail={"commit": 500}) as hub:
-        failed = _run_cli(tmp_path, hub, "--action=push", f"--root={root}", f"--repo_id={REPO}")
+        failed = run_hub_forked(tmp_path, hub, BUFFER_CLI, "--action=push", f"--root={root}", f"--repo_id={REPO}")
         assert failed.returncode == 1 and "HTTP 500" in failed.stderr and "Traceback" not in failed.stderr
         assert hub.created and not hub.files
         hub.fail.clear()  # the hub recovers: the same command again succeeds (create/branch/tag are idempotent)
-        res = _run_cli(tmp_path, hub, "--action=push", f"--root={root}", f"--repo_id={REPO}")
+        res = run_hub_forked(tmp_path, hub, BUFFER_CLI, "--action=push", f"--root={root}", f"--repo_id={REPO}")
         assert res.returncode == 0, res.stderr[-3000:]
         assert len(hub.created) == 2 and hub.tags == {"v3.0": "main"}
         received = dict(hub.files)
@@ -473,7 +257,7 @@ def test_pushed_files_carry_no_local_path_and_a_failed_push_is_retried(tmp_path,
         assert {"meta/anchors_provenance.json", "README.md", "data/chunk-000/file-000.parquet"} <= set(
             received
         )
-        markers = _machine_markers(base, root, tmp_path, Path(base).parent, tmp_path.parent)
+        markers = machine_markers(base, root, tmp_path, Path(base).parent, tmp_path.parent)
         for rel, data in received.items():
             text = data.decode("utf-8", errors="replace")
             for m in markers:
@@ -494,7 +278,7 @@ def test_pushed_files_carry_no_local_path_and_a_failed_push_is_retried(tmp_path,
             res.stderr,
             *(d.decode("latin-1") for d in received.values()),
         ):
-            assert "hf_fake_token_for_tests" not in out
+            assert HUB_TOKEN not in out
     # Locally nothing changed, so the next push is byte-identical.
     assert json.loads((root / LOCAL_PROVENANCE_FILE).read_text()) == local
 

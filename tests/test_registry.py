@@ -1,17 +1,31 @@
 """The replay-strategy registry: every strategy in one module, options grouped under its name, the trainer
-extended by a third-party package through the entry-point group alone; validation in-process."""
+extended by a third-party package through the entry-point group alone; validation in-process.
+
+Tiers: the registry and config checks are unit tests (in-process parsing); the ACT runs are integration
+(``run_main``); the third-party strategy run is e2e: a ``lerobot-train`` process that finds the toy package
+through its entry point (the ``continual`` config class, with ``--continual.<strategy>.*``, is built when
+the interpreter imports the plugin, so a package made visible later in this process would not be seen).
+It is also the suite's one ``lerobot-train --continual.*`` smoke run as a process.
+"""
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
-import sys
+import os
 from pathlib import Path
 
-import draccus
 import pytest
-from conftest import TINY_POLICY, TINY_TASKS, TRACKING_OFF, cli_env, run_cli
+from support import (
+    TINY_POLICY,
+    TINY_TASKS,
+    TRACKING_OFF,
+    cli_env,
+    parse_continual_config,
+    read_json,
+    run_cli,
+    run_main,
+)
 
 from lerobot_anchors.errors import ContinualConfigError
 from lerobot_anchors.samplers import strategies
@@ -21,16 +35,9 @@ FIXTURE = Path(__file__).parent / "fixtures" / "toy_strategy"
 BUILTIN = ["none", "fixed", "random", "anchor", "random_minus_anchors", "anchor_no_disagreement", "mir", "gss"]
 
 
-def parse(args: list[str]):
-    """The continual pipeline config as ``lerobot-continual-train`` would parse these flags (no run)."""
-    import lerobot.envs  # noqa: F401 - registers --env.type choices
-    import lerobot.policies  # noqa: F401 - registers --policy.type choices
-
-    from lerobot_anchors.plugin import register_envs
-    from lerobot_anchors.train.pipeline_config import ContinualTrainPipelineConfig
-
-    register_envs()
-    return draccus.parse(ContinualTrainPipelineConfig, args=args)
+# Kept for the modules of other groups that still import it from here (tests/test_cli.py,
+# tests/test_reliability.py); new code imports ``support.parse_continual_config``.
+parse = parse_continual_config
 
 
 def base_args(dataset, tmp_path, *extra: str) -> list[str]:
@@ -58,7 +65,7 @@ def test_every_builtin_strategy_is_registered_with_its_own_module():
 
 
 def test_strategy_options_are_grouped_under_the_strategy_name(tiny_dataset, tmp_path):
-    cfg = parse(base_args(tiny_dataset, tmp_path, "--continual.sampler=mir", "--continual.mir.candidates=7"))
+    cfg = parse_continual_config(base_args(tiny_dataset, tmp_path, "--continual.sampler=mir", "--continual.mir.candidates=7"))
     assert cfg.continual.strategy().options.candidates == 7
     for name, cls in strategies().items():  # a config field per strategy that has options
         assert hasattr(cfg.continual, name) == (cls.Options is not NoOptions)
@@ -84,7 +91,7 @@ def test_strategy_options_are_grouped_under_the_strategy_name(tiny_dataset, tmp_
 def test_bad_strategy_options_are_refused_in_process(tiny_dataset, tmp_path, flags, needle):
     from lerobot_anchors.train.entry import prepare_config
 
-    cfg = parse(base_args(tiny_dataset, tmp_path, *flags))
+    cfg = parse_continual_config(base_args(tiny_dataset, tmp_path, *flags))
     with pytest.raises(ContinualConfigError) as err:
         prepare_config(cfg)
     assert needle in str(err.value)
@@ -92,50 +99,41 @@ def test_bad_strategy_options_are_refused_in_process(tiny_dataset, tmp_path, fla
 
 
 def test_samplers_that_need_an_adapter_are_refused_for_policies_without_one(tiny_dataset, tmp_path):
+    import copy
+
     from lerobot_anchors.train.entry import prepare_config
 
     args = [a for a in base_args(tiny_dataset, tmp_path) if not a.startswith("--policy.")]
+    # parsed once (draccus: ~1.5 s of CPU a parse), then one copy per sampler, as --continual.sampler=<s> sets it
+    parsed = parse_continual_config([*args, "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false"])
     for sampler in ("anchor", "random_minus_anchors", "anchor_no_disagreement", "mir", "gss"):
-        cfg = parse([*args, "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", f"--continual.sampler={sampler}"])
+        cfg = copy.deepcopy(parsed)
+        cfg.continual.sampler = sampler
         with pytest.raises(ContinualConfigError, match="supported policy types: .*diffusion"):
             prepare_config(cfg)
     for sampler in ("none", "fixed", "random"):
-        cfg = parse([*args, "--policy.type=act", "--policy.device=cpu", "--policy.push_to_hub=false", f"--continual.sampler={sampler}"])
+        cfg = copy.deepcopy(parsed)
+        cfg.continual.sampler = sampler
         prepare_config(cfg)  # accepted: these work with any LeRobot policy
+    assert not (tmp_path / "run").exists()  # checked before anything is written
 
 
 @pytest.fixture(scope="module")
-def toy_strategy_path(tmp_path_factory) -> Path:
-    """The throwaway strategy package, pip-installed into a target folder (outside src/)."""
-    target = tmp_path_factory.mktemp("toy_site")
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "pip",
-            "install",
-            "--quiet",
-            "--no-deps",
-            "--no-build-isolation",
-            "--no-index",
-            "--target",
-            str(target),
-            str(FIXTURE),
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
-    assert out.returncode == 0, out.stderr[-3000:]
-    assert list(target.glob("toy_strategy-*.dist-info/entry_points.txt"))
-    return target
+def toy_strategy_path(tmp_path_factory) -> str:
+    """A ``PYTHONPATH`` under which the throwaway strategy package (outside src/) is installed, as far as
+    imports and entry points go: its ``src/`` and a folder with its ``*.dist-info`` (what ``pip install``
+    leaves behind, written from the fixture's own pyproject.toml by ``fixtures.visible``)."""
+    from fixtures.visible import write_dist_info
+
+    site = tmp_path_factory.mktemp("toy_site")
+    dist = write_dist_info(FIXTURE, site)
+    assert "lerobot_anchors.strategies" in (dist / "entry_points.txt").read_text()
+    return os.pathsep.join([str(site), str(FIXTURE / "src"), *filter(None, [os.environ.get("PYTHONPATH")])])
 
 
-@pytest.mark.slow
-def test_a_strategy_from_another_package_runs_through_lerobot_train(tiny_dataset, tmp_path, toy_strategy_path):
-    env = cli_env(PYTHONPATH=str(toy_strategy_path))
-    args = base_args(
-        tiny_dataset,
+def _toy_args(dataset, tmp_path) -> list[str]:
+    return base_args(
+        dataset,
         tmp_path,
         "--continual.sampler=latest_episode",
         "--continual.latest_episode.n_frames=2",
@@ -143,15 +141,32 @@ def test_a_strategy_from_another_package_runs_through_lerobot_train(tiny_dataset
         "--batch_size=4",
         "--log_freq=0",
     )
-    res = run_cli("lerobot-train", *args, env=env)
+
+
+@pytest.mark.e2e
+def test_a_strategy_from_another_package_runs_through_lerobot_train(tiny_dataset, tmp_path, toy_strategy_path):
+    res = run_cli("lerobot-train", *_toy_args(tiny_dataset, tmp_path), env=cli_env(PYTHONPATH=toy_strategy_path))
     assert res.returncode == 0, res.stderr[-4000:]
-    tasks = sorted((tmp_path / "run" / "continual" / "tasks").iterdir())
+    out = tmp_path / "run"
+    tasks = sorted((out / "continual" / "tasks").iterdir())
     manifest = json.loads((tasks[1] / "buffer_manifest.json").read_text())
     assert manifest["sampler"] == "latest_episode" and manifest["meta"]["toy"] is True
     assert len(manifest["indices"]) == 2  # its own option reached it
-    # ... and the same flag without the package is refused by name, before any work.
-    bad = run_cli("lerobot-train", *args, env=cli_env())
+    # the smoke checks of a lerobot-train --continual.* process: the run finished, per-task checkpoints
+    assert read_json(out / "continual" / "config.json")["continual"]["sampler"] == "latest_episode"
+    assert read_json(out / "continual" / "metrics.json")["complete"] is True
+    named = sorted(p.name for p in (out / "checkpoints").glob("task_*"))
+    assert named == [f"task_00_{TINY_TASKS[0].replace(' ', '_')}", f"task_01_{TINY_TASKS[1].replace(' ', '_')}"]
+    assert (out / "checkpoints" / named[-1] / "pretrained_model" / "model.safetensors").is_file()
+
+
+@pytest.mark.integration
+def test_a_strategy_without_its_package_is_refused_by_name(tiny_dataset, tmp_path):
+    """The toy run's flags without the toy package (this process never sees it): refused by name,
+    before any work."""
+    bad = run_main("lerobot-train", *_toy_args(tiny_dataset, tmp_path))
     assert bad.returncode != 0 and "latest_episode" in bad.stderr
+    assert not (tmp_path / "run").exists()
 
 
 TINY_ACT = [
@@ -170,7 +185,7 @@ TINY_ACT = [
 ]
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_plain_samplers_work_with_any_policy_and_mining_ones_fail_fast(tiny_dataset, tmp_path):
     """ACT has no adapter: `random` trains a two-task run; `anchor` is refused (exit 2) before any data."""
     repo_id, root = tiny_dataset
@@ -185,10 +200,10 @@ def test_plain_samplers_work_with_any_policy_and_mining_ones_fail_fast(tiny_data
         "--batch_size=4",
         "--log_freq=0",
     ]
-    bad = run_cli("lerobot-continual-train", *common, "--continual.sampler=anchor", f"--output_dir={tmp_path / 'a'}")
+    bad = run_main("lerobot-continual-train", *common, "--continual.sampler=anchor", f"--output_dir={tmp_path / 'a'}")
     assert bad.returncode == 2 and "supported policy types" in bad.stderr, bad.stderr[-2000:]
     assert not (tmp_path / "a").exists()  # refused before anything was read or written
-    ok = run_cli("lerobot-continual-train", *common, "--continual.sampler=random", f"--output_dir={tmp_path / 'r'}")
+    ok = run_main("lerobot-continual-train", *common, "--continual.sampler=random", f"--output_dir={tmp_path / 'r'}")
     assert ok.returncode == 0, ok.stderr[-4000:]
     tasks = sorted((tmp_path / "r" / "continual" / "tasks").iterdir())
     assert len(json.loads((tasks[1] / "buffer_manifest.json").read_text())["indices"]) > 0

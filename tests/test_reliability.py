@@ -9,16 +9,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_POLICY, TINY_TASKS, make_lowdim_dataset
 from reliability_helpers import (
     CRASH_RC,
+    HUB_TOKEN,
     SIGTERM_RC,
     fault_env,
     fault_schedule,
     has_traceback,
     outcome,
-    run_train,
+    run_train_forked,
 )
+from support import TINY_POLICY, TINY_TASKS, make_lowdim_dataset, run_cli, run_main
 
 from lerobot_anchors.errors import ContinualConfigError, DataError, NonFiniteError, RunStateError
 from lerobot_anchors.train.state import (
@@ -31,10 +32,17 @@ from lerobot_anchors.train.state import (
 )
 
 
-def parse(args):
-    from test_registry import parse as _parse
+def parse(args: list[str]):
+    """The continual pipeline config as ``lerobot-continual-train`` parses these flags (no run)."""
+    import draccus
+    import lerobot.envs  # noqa: F401 - registers --env.type choices
+    import lerobot.policies  # noqa: F401 - registers --policy.type choices
 
-    return _parse(args)
+    from lerobot_anchors.plugin import register_envs
+    from lerobot_anchors.train.pipeline_config import ContinualTrainPipelineConfig
+
+    register_envs()
+    return draccus.parse(ContinualTrainPipelineConfig, args=args)
 
 
 def args_for(dataset, out: Path, *extra: str) -> list[str]:
@@ -250,22 +258,19 @@ def test_a_non_finite_loss_stops_the_step_with_its_place():
         check_finite_step(t, 1, 3, 7, [1, 2])
 
 
-@pytest.mark.slow
-def test_a_diverging_run_stops_at_the_first_non_finite_step_without_checkpointing_it(
-    tiny_dataset, tmp_path, capsys
-):
-    """End to end: a learning rate of 1e30 makes the loss overflow within a few steps; the run exits 1 naming
-    task, step and batch, and every checkpoint on disk holds finite weights (``save_freq=1``)."""
+@pytest.mark.integration
+def test_a_diverging_run_stops_at_the_first_non_finite_step_without_checkpointing_it(tiny_dataset, tmp_path):
+    """The real run in-process: a learning rate of 1e30 makes the loss overflow within a few steps; the run
+    exits 1 naming task, step and batch, and every checkpoint on disk holds finite weights (``save_freq=1``)."""
     import re
 
     from safetensors.numpy import load_file
-    from test_bad_inputs_cli import train_main
 
     out = tmp_path / "run"
     args = [a for a in args_for(tiny_dataset, out) if not a.startswith("--continual.steps_per_task")]
-    rc = train_main([*args, "--continual.steps_per_task=8", "--continual.save_freq=1", "--policy.optimizer_lr=1e30",
-                     "--batch_size=4", "--log_freq=0"])  # fmt: skip
-    err = capsys.readouterr().err
+    res = run_main("lerobot-continual-train", *args, "--continual.steps_per_task=8", "--continual.save_freq=1",
+                   "--policy.optimizer_lr=1e30", "--batch_size=4", "--log_freq=0")  # fmt: skip
+    rc, err = res.returncode, res.stderr
     assert rc == 1 and "Traceback" not in err, err[-3000:]
     found = re.search(r"task 0, step (\d+) \(batch \d+\): loss .* is not finite", err)
     assert found, err[-3000:]
@@ -333,13 +338,15 @@ def test_the_per_task_success_line_keeps_tasks_with_a_long_common_prefix_apart()
 # tests/test_bad_inputs_cli.py::TRAIN_CASES, under the harness that fails a run whose first step begins.
 
 
-# ---- fault injection end to end: a kill at every point, resumed, equals the uninterrupted run -----------
+# ---- fault injection: a kill at every point, resumed, equals the uninterrupted run ----------------------
 #
-# One uninterrupted run (module fixture) and one faulted run killed at each point in turn, every kill
-# resumed by the next command, so each point costs one short process. Tiny sizes: 2 fetch_goals tasks x 4
-# steps, 1 eval episode per task. The tiny policy succeeds 0 of 1 episode here, so the success matrices
-# compare zeros; benchmarks/fault_matrix.py runs the same schedule (tests/reliability_helpers.py) long
-# enough to succeed (docs/results/reliability_faults.md).
+# One uninterrupted run (shared per session) and one faulted run killed at each point in turn, every kill
+# resumed by the next command. Every command is a forked child of the test process (reliability_helpers.
+# run_train_forked): a real process the fault hooks os._exit or send a real SIGTERM, without the ~30 s
+# interpreter start of a console script. The one e2e test below does the SIGTERM and the resume with the
+# real console script. Tiny sizes: 2 fetch_goals tasks x 4 steps, 1 eval episode per task. The tiny policy
+# succeeds 0 of 1 episode here, so the success matrices compare zeros; benchmarks/fault_matrix.py runs the
+# same schedule (tests/reliability_helpers.py) long enough to succeed (docs/results/reliability_faults.md).
 
 FAULT_TASKS = ["push the block to the left", "push the block to the right"]
 FAULT_SHORT = "push_left,push_right,push_far"  # the dataset's whole vocabulary: the one-hot width
@@ -369,23 +376,97 @@ def fault_args(dataset, out: Path, *extra: str) -> list[str]:
     ]
 
 
+@pytest.mark.integration
+def test_a_forked_child_renders_after_the_test_process_rendered():
+    """The forked runs below render (LeRobot 0.7's env wrapper renders at every reset), often in a test
+    process that rendered before (camera datasets, env rollouts). With Mesa's llvmpipe worker threads the
+    child then hangs at its first render, so ``support.TEST_ENV`` turns them off (``LP_NUM_THREADS=0``)."""
+    import os
+    import signal
+
+    from lerobot_anchors.envs.fetch_sim import FetchGoalsTaskEnv
+
+    def render() -> bytes:
+        env = FetchGoalsTaskEnv("push_left", ["push_left"], obs_type="pixels_agent_pos", image_size=32)
+        obs, _ = env.reset(seed=0)
+        env.close()
+        return obs["pixels"].tobytes()
+
+    assert os.environ.get("LP_NUM_THREADS") == "0"
+    here = render()
+    pid = os.fork()
+    if pid == 0:  # the child: a hang ends it by SIGALRM
+        signal.alarm(120)
+        os._exit(0 if render() == here else 3)
+    _, status = os.waitpid(pid, 0)
+    assert os.WIFEXITED(status) and os.WEXITSTATUS(status) == 0, f"child status {status} (14: hung)"
+
+
 @pytest.fixture(scope="module")
-def uninterrupted(fetch_dataset, tmp_path_factory) -> dict:
-    """The reference: the same run, never interrupted, no push (pushing is resume-safe: no effect on results)."""
-    tmp = tmp_path_factory.mktemp("uninterrupted")
-    res = run_train(tmp, fault_args(fetch_dataset, tmp / "run"), fault_env(tmp))
-    assert res.returncode == 0, res.stderr[-4000:]
-    return outcome(tmp / "run")
+def uninterrupted(fetch_dataset, session_cache) -> dict:
+    """The reference: the same run, never interrupted, no push (pushing is resume-safe: no effect on results).
+
+    Built once per session (a forked child) and only read: ``outcome`` of its folder."""
+
+    def build(folder: Path) -> dict:
+        res = run_train_forked(fault_args(fetch_dataset, folder / "run"), fault_env(folder))
+        assert res.returncode == 0, res.stderr[-4000:]
+        assert not has_traceback(res.stderr), res.stderr[-4000:]
+        return outcome(folder / "run")
+
+    _, result = session_cache.get(("fault_uninterrupted", fault_args(fetch_dataset, Path("<out>"))), build)
+    return result
 
 
-@pytest.mark.slow
+def _assert_same_outcome(got: dict, want: dict) -> None:
+    """A faulted-and-resumed run ended exactly as the uninterrupted one."""
+    assert got["metrics_complete"] is True
+    assert got["success"] == want["success"]
+    np.testing.assert_allclose(got["loss"], want["loss"], rtol=1e-5)
+    assert len(got["manifests"]) == len(want["manifests"]) == 2
+    assert len(got["manifests"][1]) > 0 and "anchor" in set(got["manifests"][1].reasons.tolist())
+    for a, b in zip(want["manifests"], got["manifests"]):
+        assert a.equals(b)
+    assert got["weights"] == want["weights"]
+    common = set(got["checkpoints"]) & set(want["checkpoints"])
+    assert common == {"000002", "000004", "000006", "000008"}
+    assert {c: got["checkpoints"][c] for c in common} == {c: want["checkpoints"][c] for c in common}
+
+
+def _check(res, rc: int) -> None:
+    assert res.returncode == rc, f"exit {res.returncode}, expected {rc}:\n{res.stderr[-4000:]}"
+    assert not has_traceback(res.stderr), res.stderr[-4000:]
+
+
+@pytest.mark.e2e
+def test_sigterm_to_the_console_script_then_resume_equals_the_uninterrupted_run(
+    fetch_dataset, uninterrupted, tmp_path
+):
+    """The installed ``lerobot-continual-train`` as a process: a real SIGTERM after step 1 of task 1 stops
+    it at a safe point (exit 143, a step-exact checkpoint); the console script resumed ends as the
+    uninterrupted run (a forked child of the test process: the same result either way)."""
+    out = tmp_path / "run"
+    args = fault_args(fetch_dataset, out)
+    env = fault_env(tmp_path, signal="step:5")
+    res = run_cli("lerobot-continual-train", *args, env=env, timeout=900)
+    _check(res, SIGTERM_RC)
+    assert "stopped at a safe point (task 1" in res.stderr
+    assert (out / "checkpoints" / "000005").is_dir()
+    assert json.loads((out / "continual" / "state.json").read_text())["trained"] == [True, False]
+    res = run_cli("lerobot-continual-train", *args, "--resume=true", env=fault_env(tmp_path), timeout=900)
+    _check(res, 0)
+    _assert_same_outcome(outcome(out), uninterrupted)
+
+
+@pytest.mark.integration
 def test_kill_at_every_point_then_resume_equals_the_uninterrupted_run(fetch_dataset, uninterrupted, tmp_path):
     """Killed (SIGKILL-like ``os._exit``) before the first checkpoint, mid-task between ``save_freq``
     checkpoints, after mining a boundary, between a buffer's export and its upload, with the hub down,
-    by a real SIGTERM mid-task and during an evaluation; each command resumes the previous one."""
+    by a real SIGTERM mid-task and during an evaluation; each command (a forked child pointed at the
+    loopback hub) resumes the previous one."""
     import shutil
 
-    from test_push import FakeHub, _machine_markers
+    from hub_support import FakeHub, machine_markers
 
     from lerobot_anchors.train.buffers import PUSHED_FILE
 
@@ -410,49 +491,45 @@ def test_kill_at_every_point_then_resume_equals_the_uninterrupted_run(fetch_data
     ]
     assert [f.rc for f in faults] == [CRASH_RC] * 4 + [1, SIGTERM_RC, CRASH_RC, 0]
 
-    def check(res, rc: int):
-        assert res.returncode == rc, f"exit {res.returncode}, expected {rc}:\n{res.stderr[-4000:]}"
-        assert not has_traceback(res.stderr), res.stderr[-4000:]
-
     with FakeHub() as hub:
         # 1. Before the first checkpoint (save_freq 2, killed after step 1): nothing to resume weights from.
-        check(run_train(tmp_path, args, fault_env(tmp_path, hub, crash="step:1")), CRASH_RC)
+        _check(run_train_forked(args, fault_env(tmp_path, hub, crash="step:1")), CRASH_RC)
         assert not ckpts.exists() or not any(p.name.isdigit() for p in ckpts.iterdir())
         # 2. Mid-task: after step 3 of task 0, one step past the save_freq checkpoint 000002.
-        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="step:3")), CRASH_RC)
+        _check(run_train_forked(resume, fault_env(tmp_path, hub, crash="step:3")), CRASH_RC)
         assert sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) == ["000002"]
         # 3. Mining boundary 1: mined and built, manifest not yet written.
-        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="mining:1")), CRASH_RC)
+        _check(run_train_forked(resume, fault_env(tmp_path, hub, crash="mining:1")), CRASH_RC)
         state = json.loads((out / "continual" / "state.json").read_text())
         assert state["trained"] == [True, False] and state["evaluated"] == [True, False]
         assert not (task1 / "buffer_manifest.json").exists()
         # 4. The buffer push: manifest saved and buffer exported, killed before the upload.
-        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="push:1")), CRASH_RC)
+        _check(run_train_forked(resume, fault_env(tmp_path, hub, crash="push:1")), CRASH_RC)
         assert (task1 / "buffer_manifest.json").exists() and (
             task1 / "buffer_dataset" / "meta" / "info.json"
         ).exists()
         assert not (task1 / PUSHED_FILE).exists() and not hub.files
         # 5. The hub is down: the resumed run retries the push, fails cleanly (exit 1) and says how to go on.
         hub.fail["commit"] = 500
-        res = run_train(tmp_path, resume, fault_env(tmp_path, hub))
-        check(res, 1)
+        res = run_train_forked(resume, fault_env(tmp_path, hub))
+        _check(res, 1)
         assert "me/faults_task01" in res.stderr and "--resume=true" in res.stderr and "HTTP 500" in res.stderr
-        assert "hf_fake_token_for_tests" not in res.stderr + res.stdout
+        assert HUB_TOKEN not in res.stderr + res.stdout
         assert not (task1 / PUSHED_FILE).exists() and not hub.files
         hub.fail.clear()
         # 6. The hub is back: the push is retried and lands; then a real SIGTERM after step 1 of task 1 stops
         #    at a safe point (a step-exact checkpoint 000005, exit 143).
-        res = run_train(tmp_path, resume, fault_env(tmp_path, hub, signal="step:5"))
-        check(res, 143)
+        res = run_train_forked(resume, fault_env(tmp_path, hub, signal="step:5"))
+        _check(res, 143)
         assert "stopped at a safe point (task 1" in res.stderr
         assert (task1 / PUSHED_FILE).exists() and (ckpts / "000005").is_dir()
         assert {"meta/info.json", "meta/anchors_provenance.json", "README.md"} <= set(hub.files)
         commits = len(hub.commits)
         # What the hub received from the training run names no local path, user name or token.
-        markers = _machine_markers(tmp_path, fetch_dataset[1], out)
+        markers = machine_markers(tmp_path, fetch_dataset[1], out)
         for rel, data in hub.files.items():
             text = data.decode("latin-1")
-            assert "hf_fake_token_for_tests" not in text, rel
+            assert HUB_TOKEN not in text, rel
             assert not [m for m in markers if m in text], f"{rel} names a local path"
         # `last` lost and a newer checkpoint killed mid-write (no continual_state.json): the resume falls
         # back to 000005, never to fresh weights (000007 is a step this run never checkpoints).
@@ -460,22 +537,11 @@ def test_kill_at_every_point_then_resume_equals_the_uninterrupted_run(fetch_data
         (ckpts / "000007" / "training_state" / CKPT_STATE_FILE).unlink()
         (ckpts / "last").unlink()
         # 7. During task 1's evaluation: rollouts done, results not yet written.
-        check(run_train(tmp_path, resume, fault_env(tmp_path, hub, crash="eval:1")), CRASH_RC)
+        _check(run_train_forked(resume, fault_env(tmp_path, hub, crash="eval:1")), CRASH_RC)
         assert json.loads((out / "continual" / "state.json").read_text())["evaluated"] == [True, False]
         # 8. Resumed to the end; the pushed buffer is not pushed again.
-        res = run_train(tmp_path, resume, fault_env(tmp_path, hub))
-        check(res, 0)
+        res = run_train_forked(resume, fault_env(tmp_path, hub))
+        _check(res, 0)
         assert len(hub.commits) == commits
 
-    got = outcome(out)
-    assert got["metrics_complete"] is True
-    assert got["success"] == uninterrupted["success"]
-    np.testing.assert_allclose(got["loss"], uninterrupted["loss"], rtol=1e-5)
-    assert len(got["manifests"]) == len(uninterrupted["manifests"]) == 2
-    assert len(got["manifests"][1]) > 0 and "anchor" in set(got["manifests"][1].reasons.tolist())
-    for a, b in zip(uninterrupted["manifests"], got["manifests"]):
-        assert a.equals(b)
-    assert got["weights"] == uninterrupted["weights"]
-    common = set(got["checkpoints"]) & set(uninterrupted["checkpoints"])
-    assert common == {"000002", "000004", "000006", "000008"}
-    assert {c: got["checkpoints"][c] for c in common} == {c: uninterrupted["checkpoints"][c] for c in common}
+    _assert_same_outcome(outcome(out), uninterrupted)

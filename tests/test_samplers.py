@@ -1,4 +1,4 @@
-"""Tests of replay budgets, buffer manifests, the replay samplers and the mixed batch sampler."""
+"""Tests of replay budgets, buffer manifests, the replay samplers and the mixed batch sampler (unit)."""
 
 from __future__ import annotations
 
@@ -17,6 +17,8 @@ from lerobot_anchors.samplers import (
     ReplayBatchSampler,
     build_manifest,
 )
+
+pytestmark = pytest.mark.unit
 
 EPISODE_LENGTHS = {0: [30, 50, 40, 60, 20], 1: [45, 35, 55, 25], 2: [40, 40, 40]}
 
@@ -231,9 +233,20 @@ def _episodes(man: BufferManifest) -> set[tuple[int, int]]:
 
 
 def _assert_whole_episodes(man: BufferManifest, past: PastData) -> None:
-    for t, e in _episodes(man):
-        full = past.indices[(past.task_ids == t) & (past.episode_ids == e)]
-        assert np.array_equal(np.sort(man.indices[(man.task_ids == t) & (man.episode_ids == e)]), full)
+    """FixedER's shape: per task, whole episodes plus at most one partial episode, and that partial one a
+    single contiguous window of its episode's frames (FixedER counts its budget in frames: whole
+    episodes while they fit, then one window of the next)."""
+    for t in np.unique(man.task_ids).tolist():
+        partial = 0
+        for e in {e for tt, e in _episodes(man) if tt == t}:
+            full = past.indices[(past.task_ids == t) & (past.episode_ids == e)]
+            got = np.sort(man.indices[(man.task_ids == t) & (man.episode_ids == e)])
+            assert 0 < len(got) <= len(full) and np.isin(got, full).all()
+            if len(got) < len(full):
+                partial += 1
+                start = int(np.searchsorted(full, got[0]))
+                assert np.array_equal(got, full[start : start + len(got)]), f"task {t} episode {e}: not contiguous"
+        assert partial <= 1, f"task {t} has {partial} partial episodes"
 
 
 def test_fixed_er_never_resamples_earlier_tasks() -> None:
@@ -252,16 +265,19 @@ def test_fixed_er_never_resamples_earlier_tasks() -> None:
         _assert_whole_episodes(man, full_past)
         assert set(man.reasons.tolist()) == {"episode"}
         assert not np.isin(man.indices, current).any()
+        assert len(np.unique(man.indices)) == len(man)
         # only the task that just ended was added
         assert set(man.task_ids.tolist()) == set(range(boundary))
         if previous is not None:
-            assert np.array_equal(man.indices[: len(previous)], previous.indices)
+            assert np.array_equal(man.indices[: len(previous)], previous.indices)  # earlier frames kept as is
             assert set(man.task_ids[len(previous) :].tolist()) == {boundary - 1}
-        # per-task allocation: at least the fraction, overshoot below one episode
+        # equal frame budgets: exactly RandER's ceil(f * N_past) frames at every boundary, task j keeping
+        # ceil(f * N_0..j) - ceil(f * N_0..j-1) of them (docs/architecture.md, "Fair comparisons")
+        assert len(man) == len(build_manifest("random", past, budget, seed=9, task_index=boundary))
+        cum = np.cumsum([int((full_past.task_ids == t).sum()) for t in range(boundary)])
+        bounds = [0, *(math.ceil(round(0.3 * int(c), 9)) for c in cum)]
         for t in range(boundary):
-            n_t = int((full_past.task_ids == t).sum())
-            got = int((man.task_ids == t).sum())
-            assert math.ceil(0.3 * n_t) <= got < math.ceil(0.3 * n_t) + max(EPISODE_LENGTHS[t])
+            assert int((man.task_ids == t).sum()) == bounds[t + 1] - bounds[t]
         history.append(man)
         previous = man
     # Rebuilding from scratch (e.g. after losing the previous manifest) gives the same buffer.

@@ -19,6 +19,8 @@ from lerobot_anchors.errors import ContinualConfigError
 
 torch.set_num_threads(1)
 
+pytestmark = pytest.mark.unit  # planted cases and a tiny in-process policy
+
 EP_LEN, SPLIT, H, START = 22, 10, 16, 1  # episode length, first goal-dependent frame, horizon, n_obs_steps - 1
 
 

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import TINY_POLICY
+from support import TINY_POLICY, run_main
 
 needs_metaworld = pytest.mark.skipif(
     importlib.util.find_spec("metaworld") is None,
@@ -122,10 +122,10 @@ def test_episode_cap_reaches_both_lerobot_eval_apis():
 
 
 @needs_metaworld
-@pytest.mark.slow
+@pytest.mark.integration
 def test_continual_checkpoint_evaluates_on_lerobots_own_metaworld_env(stock_dataset, tmp_path):
-    """``--env.type=metaworld`` run (LeRobot's type, not ours), then its task-0 checkpoint on that env."""
-    from anchors_run_helpers import run_in_process
+    """``--env.type=metaworld`` run (LeRobot's type, not ours; ``lerobot-continual-train`` in-process),
+    then its task-0 checkpoint on that env."""
     from lerobot.datasets import LeRobotDatasetMetadata
     from lerobot.envs.configs import EnvConfig
 
@@ -134,25 +134,25 @@ def test_continual_checkpoint_evaluates_on_lerobots_own_metaworld_env(stock_data
 
     root, description = stock_dataset
     out = tmp_path / "run"
-    run_in_process(
-        [
-            f"--dataset.repo_id={REPO}",
-            f"--dataset.root={root}",
-            "--dataset.use_imagenet_stats=false",
-            *STOCK_CAMERA_POLICY,
-            "--env.type=metaworld",
-            f"--env.task={STOCK_TASK}",
-            f"--continual.tasks=[{description}]",
-            "--continual.sampler=none",
-            "--continual.eval.enable=false",  # evaluated below, with a rollout cap
-            "--continual.eval.heldout_loss=false",
-            "--continual.steps_per_task=2",
-            "--batch_size=2",
-            "--log_freq=0",
-            "--seed=3",
-            f"--output_dir={out}",
-        ]
+    res = run_main(
+        "lerobot-continual-train",
+        f"--dataset.repo_id={REPO}",
+        f"--dataset.root={root}",
+        "--dataset.use_imagenet_stats=false",
+        *STOCK_CAMERA_POLICY,
+        "--env.type=metaworld",
+        f"--env.task={STOCK_TASK}",
+        f"--continual.tasks=[{description}]",
+        "--continual.sampler=none",
+        "--continual.eval.enable=false",  # evaluated below, with a rollout cap
+        "--continual.eval.heldout_loss=false",
+        "--continual.steps_per_task=2",
+        "--batch_size=2",
+        "--log_freq=0",
+        "--seed=3",
+        f"--output_dir={out}",
     )
+    assert res.returncode == 0, res.stderr[-4000:]
     assert json.loads((out / "continual" / "metrics.json").read_text())["complete"] is True
     ckpts = sorted((out / "checkpoints").glob("task_00_*/pretrained_model"))
     assert len(ckpts) == 1, sorted(p.name for p in (out / "checkpoints").iterdir())

@@ -2,22 +2,17 @@
 
 ``.ci/run`` runs this once per supported LeRobot (0.6.1 and 0.7.1): a release that adds a field to
 ``TrainPipelineConfig`` or one of its groups fails ``test_every_stock_field_is_classified`` until the field
-is given a rule in ``lerobot_anchors.stock_fields.RULES``.
+is given a rule in ``lerobot_anchors.stock_fields.RULES``. Unit tests, except the refusal through
+``lerobot-continual-train``'s ``main`` (integration, in-process).
 """
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
-from pathlib import Path
-
 import pytest
+from support import draccus_help_cached, run_main
 
 from lerobot_anchors import stock_fields as sf
 from lerobot_anchors.errors import ContinualConfigError
-
-BIN = Path(sys.executable).parent
 
 
 def _cfg(**policy_kwargs):
@@ -182,11 +177,12 @@ def test_mapped_fields_are_accepted():
     sf.check_stock_fields(cfg, argv=[])
 
 
+@pytest.mark.integration
 def test_a_refused_flag_exits_2_before_any_data_is_read(tmp_path):
     missing_root = tmp_path / "no-such-dataset"
-    out = subprocess.run(
-        [
-            str(BIN / "lerobot-continual-train"),
+    with draccus_help_cached():
+        out = run_main(
+            "lerobot-continual-train",
             "--dataset.repo_id=local/none",
             f"--dataset.root={missing_root}",
             "--policy.type=diffusion",
@@ -197,12 +193,7 @@ def test_a_refused_flag_exits_2_before_any_data_is_read(tmp_path):
             "--continual.eval.enable=false",
             "--steps=10",
             f"--output_dir={tmp_path / 'out'}",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=300,
-        env={**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1", "WANDB_MODE": "disabled"},
-    )
+        )
     assert out.returncode == 2, out.stderr[-2000:]
     assert "--steps=10" in out.stderr and "--continual.steps_per_task" in out.stderr, out.stderr[-2000:]
     assert "Could not read dataset" not in out.stderr  # refused before the dataset was looked at

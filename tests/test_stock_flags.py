@@ -1,11 +1,13 @@
 """Stock ``lerobot-train`` flags a continual run honours: ``--peft.*`` (LoRA), ``--save_freq``,
 ``--save_checkpoint_to_hub`` / ``--policy.push_to_hub`` and the mining statistics sent to the tracker.
 
-The end-to-end test trains a real tiny DiffusionPolicy with a LoRA adapter (LeRobot has no default LoRA
+The integration test trains a real tiny DiffusionPolicy with a LoRA adapter (LeRobot has no default LoRA
 targets for diffusion, so ``--peft.target_modules=all-linear``: its Linear layers) and pushes to the
-loopback fake hub of ``tests/test_push.py``: an uninterrupted reference run, then the same run stopped by
+loopback fake hub of ``tests/hub_support.py``: an uninterrupted reference run, then the same run stopped by
 a failed push, killed after a mid-task checkpoint and resumed, must end with the same adapter, every
-checkpoint and the final policy on the hub, and nothing local in what was received.
+checkpoint and the final policy on the hub, and nothing local in what was received. Every run is
+``lerobot-continual-train``'s ``main()`` in a forked child of the test process (a real process the crash
+hook can ``os._exit``, huggingface_hub pointed at the hub in the child), so no interpreter is started.
 """
 
 from __future__ import annotations
@@ -13,22 +15,21 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import subprocess
-import sys
 import types
 from pathlib import Path
 
 import pytest
 import torch
-from conftest import TRACKING_OFF, cli_env, make_lowdim_dataset, run_cli
-from test_push import DRIVER, FakeHub, _machine_markers
+from hub_support import HUB_TOKEN, ModelHub, machine_markers, run_hub_forked
+from support import TRACKING_OFF, make_lowdim_dataset
 
 from lerobot_anchors.errors import ContinualConfigError
 
 torch.set_num_threads(1)
 
 TASKS = ["reach the left target", "reach the right target"]
-TOKEN = "hf_fake_token_for_tests"
+TOKEN = HUB_TOKEN
+TRAIN_CLI = "lerobot-continual-train"
 REPO = "me/lora_policy"
 TINY = dict(
     device="cpu",
@@ -225,51 +226,13 @@ def _args(base: Path, out: Path, *extra: str) -> list[str]:
     ]
 
 
-def _run_hub(tmp_path: Path, hub: FakeHub, args, **env) -> subprocess.CompletedProcess:
-    driver = tmp_path / "train_driver.py"
-    driver.write_text(
-        DRIVER.replace(
-            "from lerobot_anchors.cli.buffer import main\n\nsys.exit(main(sys.argv[1:]))",
-            "sys.argv[0] = 'lerobot-continual-train'\nfrom lerobot_anchors.cli.train import main\n\nmain()",
-        )
-    )
-    assert "cli.train" in driver.read_text()
-    dead = "http://127.0.0.1:9"
-    full_env = cli_env(
-        HF_HUB_OFFLINE=None,
-        HF_ENDPOINT=hub.url,
-        HF_TOKEN=TOKEN,
-        HF_HUB_DISABLE_TELEMETRY="1",
-        HF_HUB_DISABLE_XET="1",
-        HF_HOME=str(tmp_path / "hf_home"),
-        FAKE_HUB_PORT=str(hub.port),
-        HTTPS_PROXY=dead,
-        HTTP_PROXY=dead,
-        ALL_PROXY=dead,
-        NO_PROXY="127.0.0.1,localhost",
-        **env,
-    )
-    return subprocess.run(
-        [sys.executable, str(driver), *args], env=full_env, capture_output=True, text=True, timeout=300
-    )
-
-
-class ModelHub(FakeHub):
-    """The fake hub of test_push.py, taking model-repo commits too (it routes dataset repos only)."""
-
-    def _route(self, h, kind, path, body):
-        if kind == "commit" and "/api/models/" in path:
-            path = path.replace("/api/models/", "/api/datasets/", 1)
-        return super()._route(h, kind, path, body)
-
-
 def _adapter(ckpt: Path) -> dict[str, torch.Tensor]:
     from safetensors.torch import load_file
 
     return load_file(str(ckpt / "pretrained_model" / "adapter_model.safetensors"))
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_lora_save_freq_resume_and_hub_pushes(pretrained, tmp_path):
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets import LeRobotDatasetMetadata
@@ -279,7 +242,7 @@ def test_lora_save_freq_resume_and_hub_pushes(pretrained, tmp_path):
 
     base = pretrained
     ref = tmp_path / "ref"
-    res = run_cli("lerobot-continual-train", *_args(base, ref), timeout=300)
+    res = run_hub_forked(tmp_path, None, TRAIN_CLI, *_args(base, ref), timeout=600)
     assert res.returncode == 0, res.stderr[-3000:]
     ckpts = ref / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) == ["000002", "000004", "000006", "000008"]
@@ -309,7 +272,7 @@ def test_lora_save_freq_resume_and_hub_pushes(pretrained, tmp_path):
     args = _args(base, out, *push)
     with ModelHub(fail={"commit": 500}) as hub:
         # 1. The first checkpoint's push fails: the run stops (exit 1) with the checkpoint kept on disk.
-        r1 = _run_hub(tmp_path, hub, args)
+        r1 = run_hub_forked(tmp_path, hub, TRAIN_CLI, *args, timeout=600)
         assert r1.returncode == 1, r1.stderr[-3000:]
         (line,) = [x for x in r1.stderr.splitlines() if x.startswith("lerobot-continual-train:")]
         assert line.startswith("lerobot-continual-train: failed: pushing checkpoint 000002"), line
@@ -317,13 +280,15 @@ def test_lora_save_freq_resume_and_hub_pushes(pretrained, tmp_path):
         assert (out / "checkpoints" / "000002").is_dir() and not hub.files
         hub.fail.clear()
         # 2. Resumed (the failed push is retried first), killed right after the mid-task checkpoint at step 6.
-        r2 = _run_hub(tmp_path, hub, [*args, "--resume=true"], LEROBOT_ANCHORS_CRASH_AT="step:6")
+        r2 = run_hub_forked(
+            tmp_path, hub, TRAIN_CLI, *args, "--resume=true", timeout=600, LEROBOT_ANCHORS_CRASH_AT="step:6"
+        )
         assert r2.returncode == 17, r2.stderr[-3000:]
         assert {f"checkpoints/{s}/training_state/continual_state.json" for s in ("000002", "000004", "000006")} <= set(
             hub.files
         )
         # 3. Resumed to the end.
-        r3 = _run_hub(tmp_path, hub, [*args, "--resume=true"])
+        r3 = run_hub_forked(tmp_path, hub, TRAIN_CLI, *args, "--resume=true", timeout=600)
         assert r3.returncode == 0, r3.stderr[-3000:]
         assert "Resumed weights" in r3.stderr
         received = dict(hub.files)
@@ -340,7 +305,7 @@ def test_lora_save_freq_resume_and_hub_pushes(pretrained, tmp_path):
     ).read_bytes()
     assert json.loads((out / "continual" / "hub_pushed.json").read_text())["policy"] == "000008"
     # Nothing local and no token in anything received.
-    markers = _machine_markers(base, out, tmp_path, tmp_path.parent)
+    markers = machine_markers(base, out, tmp_path, tmp_path.parent)
     for rel, data in received.items():
         text = data.decode("latin-1")
         assert TOKEN not in text, rel

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_lowdim_dataset
+from support import lowdim_dataset
 
 from lerobot_anchors.cli.tasks import main
 
@@ -15,12 +15,12 @@ TASKS = ["pick the red cube", "place it in the bowl"]
 
 
 @pytest.fixture(scope="module")
-def two_datasets(tmp_path_factory) -> tuple[Path, Path]:
-    """A two-task dataset (3 episodes each, 12 frames) and a one-task dataset with episodes of 9 frames."""
-    base = tmp_path_factory.mktemp("tasks_cli")
-    make_lowdim_dataset(base / "a", "local/a", tasks=TASKS, episodes_per_task=3, length=12)
-    make_lowdim_dataset(base / "b", "local/b", tasks=["open the drawer"], episodes_per_task=2, length=9)
-    return base / "a", base / "b"
+def two_datasets(session_cache) -> tuple[Path, Path]:
+    """A two-task dataset (3 episodes each, 12 frames) and a one-task dataset with episodes of 9 frames
+    (shared by the session: read only)."""
+    _, a = lowdim_dataset(session_cache, "local/a", tasks=TASKS, episodes_per_task=3, length=12)
+    _, b = lowdim_dataset(session_cache, "local/b", tasks=["open the drawer"], episodes_per_task=2, length=9)
+    return a, b
 
 
 def _run(capsys, *args: str) -> tuple[int, str, str]:

@@ -256,14 +256,16 @@ CAMERA_POLICY_FLAGS = [
 ]
 
 
-@pytest.mark.slow
+@pytest.mark.integration
 def test_camera_run_killed_mid_task_1_resumes_to_the_uninterrupted_result(video_root, tmp_path):
     """A two-task ``anchor`` run on the video dataset, killed (``os._exit``, nothing cleaned up) inside task 1
     one step after its ``--continual.save_freq`` checkpoint, then resumed: manifests, loss matrix, the
     weights of every checkpoint and of the end equal an uninterrupted run's. The memory-mapped video cache
-    is rebuilt by the resumed process (decoded again into the same file, bit-identical)."""
-    from conftest import TINY_POLICY, cli_env, run_cli
-    from reliability_helpers import CRASH_RC, outcome
+    is rebuilt by the resumed process (decoded again into the same file, bit-identical). Each run is
+    ``lerobot-continual-train``'s ``main()`` in a forked child of the test process (a real process the
+    crash hook ends, no interpreter start)."""
+    from reliability_helpers import CRASH_RC, outcome, run_train_forked
+    from support import TINY_POLICY, cli_env
 
     from lerobot_anchors.train.state import CRASH_ENV
 
@@ -284,15 +286,15 @@ def test_camera_run_killed_mid_task_1_resumes_to_the_uninterrupted_result(video_
         assert res.returncode == rc, f"exit {res.returncode}, expected {rc}:\n{res.stderr[-4000:]}"
 
     ref, run = tmp_path / "ref", tmp_path / "run"
-    check(run_cli("lerobot-continual-train", *args(ref)), 0)
+    check(run_train_forked(args(ref), cli_env()), 0)
     # Task 1 is global steps 5..8; its save_freq checkpoint is 000006; the kill comes after step 7.
-    check(run_cli("lerobot-continual-train", *args(run), env=cli_env(**{CRASH_ENV: "step:7"})), CRASH_RC)
+    check(run_train_forked(args(run), cli_env(**{CRASH_ENV: "step:7"})), CRASH_RC)
     state = json.loads((run / "continual" / "state.json").read_text())
     assert state["trained"] == [True, False]
     assert sorted(p.name for p in (run / "checkpoints").iterdir() if p.name.isdigit()) == ["000002", "000004", "000006"]
     cache = run / "continual" / "video_cache" / "00" / f"{CAM}.npy"
     killed_mtime = cache.stat().st_mtime_ns
-    check(run_cli("lerobot-continual-train", *args(run), "--resume=true"), 0)
+    check(run_train_forked([*args(run), "--resume=true"], cli_env(**{CRASH_ENV: None})), 0)
 
     got, want = outcome(run), outcome(ref)
     assert got["metrics_complete"] is True

@@ -1,5 +1,9 @@
 """Adapters for the flow-matching VLAs (pi0, pi0.5, SmolVLA) against real, tiny, offline LeRobot policies.
 
+Integration tier (the module builds and trains three real VLAs). Every test is independent of the global
+RNG state other tests leave: the policies are built under ``torch.manual_seed``, trained with seeded
+generators (``vla_helpers.train_briefly``) and every disagreement draws from per-frame generators.
+
 Skipped where LeRobot's VLA dependencies (the ``[vla]`` extra: transformers, num2words, scipy) are absent.
 Tiny configs, local tokenizers and the pi0/pi0.5 size patches live in ``tests/vla_helpers.py``.
 """
@@ -32,6 +36,9 @@ from lerobot_anchors.adapters.base import randn  # noqa: E402
 from lerobot_anchors.adapters.flow import FlowMatchingAdapter  # noqa: E402
 
 torch.set_num_threads(1)
+
+# Integration: three real tiny VLAs (transformers' Gemma / SmolVLM) built, preprocessed and trained per module.
+pytestmark = pytest.mark.integration
 
 POLICY_TYPES = ("pi0", "pi05", "smolvla")
 REPO = "local/vla_tiny"
@@ -75,9 +82,14 @@ def vla(request, vla_root, assets):
 
 @pytest.fixture(scope="module")
 def trained(vla):
-    """A copy of the policy after 20 Adam steps on the whole dataset (5-8 s each on one busy core)."""
+    """A copy of the policy after 40 Adam steps on the whole dataset (5-10 s each on one busy core).
+
+    Seeded inside ``train_briefly`` (rows and the policy's noise/time draws): the same policy whichever
+    tests ran before. 40 steps, not 20: after 20 the policy reads the task for most training seeds but not
+    all (pi0.5, 1 of 8 seeds: flipped/normal 1.5x, 89 % of flipped frames above the normal median).
+    """
     _, _, policy, _, full = vla
-    return H.train_briefly(copy.deepcopy(policy), full, steps=20, lr=5e-3)
+    return H.train_briefly(copy.deepcopy(policy), full, steps=40, lr=5e-3, seed=0)
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -257,12 +269,14 @@ def test_disagreement_near_zero_at_tiny_level_and_high_for_flipped_labels(vla, t
     adapter = make_adapter(trained)
     near = adapter.action_disagreement(full, 0.01, _gens(64))
     far = adapter.action_disagreement(full, 1.0, _gens(64))
+    # Margins, measured over 28 training seeds (pi0 8, pi0.5 12, SmolVLA 8; 40 steps): near.max 0.013-0.020,
+    # far/near 18-32x, flipped/normal 4.0-7.8x, flipped frames above the normal median 100 % every time.
     assert near.shape == (64,) and near.max() < 0.05  # t0 = 0.01 keeps 99 % of the label
     assert far.mean() > 5 * near.mean()
     normal = adapter.action_disagreement(full, 0.2, _gens(64))
     flipped = adapter.action_disagreement(dict(full, action=-full["action"]), 0.2, _gens(64))
     # The flipped label is the other task's action: only a policy that reads the task pulls it back.
-    assert flipped.mean() > 2 * normal.mean()  # 3.2-5.1x measured
+    assert flipped.mean() > 2 * normal.mean()
     assert (flipped > normal.median()).float().mean() > 0.9
 
 

@@ -1,15 +1,16 @@
 """End to end with the flow-matching VLAs: tiny random-weight SmolVLA / pi0 / pi0.5, a two-task camera dataset
-from the fetch_goals experts, evaluation in the MuJoCo env.
+from the fetch_goals experts, evaluation in the MuJoCo env. Integration tier: every run is in-process.
 
-* SmolVLA + ``anchor`` runs as users run it: ``lerobot-train`` in a subprocess. SmolVLA reads its VLM config
-  and tokenizer from ``--policy.vlm_model_name``, which may be a local folder (``vla_helpers``).
-* pi0 / pi0.5 (``anchor``) and SmolVLA + ``mir`` / ``random`` run **in-process, through the console script's own entry**
-  (``lerobot_anchors.cli.train.main`` with ``sys.argv``; the same draccus parsing, validation and run): pi0
-  and pi0.5 can only be built tiny with the monkeypatches of ``vla_helpers.tiny_paligemma``, which must not
-  leave the test process, and in-process runs also save the subprocess's imports. Their tokenizer comes from
-  a local Hugging Face cache under pi0's hard-coded name (LeRobot 0.6.1) or from
-  ``--policy.text_tokenizer_name=<folder>`` (LeRobot 0.7).
+* SmolVLA + ``anchor`` runs as users run it, through ``lerobot-train --continual.*`` (its ``main()`` in this
+  process, ``support.run_main``: LeRobot's own entry with the plugin's override). SmolVLA reads its VLM
+  config and tokenizer from ``--policy.vlm_model_name``, which may be a local folder (``vla_helpers``).
+* pi0 / pi0.5 (``anchor``) and SmolVLA + ``mir`` / ``random`` run through ``lerobot-continual-train``'s
+  ``main()`` in this process (the same draccus parsing, validation and run): pi0 and pi0.5 can only be
+  built tiny with the monkeypatches of ``vla_helpers.tiny_paligemma``, which must not leave the test
+  process. Their tokenizer comes from a local Hugging Face cache under pi0's hard-coded name (LeRobot
+  0.6.1) or from ``--policy.text_tokenizer_name=<folder>`` (LeRobot 0.7).
 
+The one ``lerobot-train --continual.*`` process of the suite is tests/test_registry.py's (e2e tier).
 Tiny sizes everywhere (32 px camera, chunk 8, 4 Euler steps, 4 steps per task, batch 4, one eval episode
 of 8 steps): this checks wiring and bookkeeping, not learning.
 """
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -29,11 +29,11 @@ pytest.importorskip("num2words")
 pytest.importorskip("scipy")
 
 import vla_helpers as H  # noqa: E402
-from conftest import TRACKING_OFF, cli_env, run_cli  # noqa: E402
+from support import TRACKING_OFF, run_main  # noqa: E402
 
 from lerobot_anchors.samplers import BufferManifest  # noqa: E402
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.integration
 
 SHORT = ["push_left", "push_right"]
 TASKS = ["push the block to the left", "push the block to the right"]
@@ -157,23 +157,18 @@ def run_flags(
 
 
 def run_in_process(monkeypatch, flags: list[str], assets: Path, policy_type: str) -> None:
-    """``lerobot-continual-train <flags>`` in this process (``cli.train.main``, argv as the console script)."""
+    """``lerobot-continual-train <flags>`` in this process (``support.run_main``: argv as the console script)."""
     import contextlib
 
     import huggingface_hub.constants
 
-    from lerobot_anchors.cli.train import main
-
     # pi0/pi0.5 on LeRobot 0.6.1 load the tokenizer by its hub name: resolve it from the local cache, as
     # HF_HUB_CACHE=<dir> would for a subprocess (transformers reads the constant at call time).
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_CACHE", str(assets / "hub"))
-    monkeypatch.setattr(sys, "argv", ["lerobot-continual-train", *flags])
     tiny = H.tiny_paligemma(policy_type) if policy_type in ("pi0", "pi05") else contextlib.nullcontext()
     with tiny:
-        try:
-            main()
-        except SystemExit as e:  # the entry exits only on an error (after printing its one-line reason)
-            pytest.fail(f"lerobot-continual-train exited with {e.code}")
+        res = run_main("lerobot-continual-train", *flags)
+    assert res.returncode == 0, f"lerobot-continual-train exited {res.returncode}:\n{res.stderr[-4000:]}"
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -242,13 +237,10 @@ def latent_dim(policy_type: str, width: int = 64) -> int:
 # tests
 # ----------------------------------------------------------------------------------------------------------
 def test_lerobot_train_smolvla_anchor_end_to_end(camera_dataset, assets, tmp_path):
-    """``lerobot-train --policy.type=smolvla --continual.sampler=anchor``: mines, replays, writes every artifact."""
+    """``lerobot-train --policy.type=smolvla --continual.sampler=anchor`` (in-process): mines, replays,
+    writes every artifact."""
     out = tmp_path / "run"
-    res = run_cli(
-        "lerobot-train",
-        *run_flags(camera_dataset, out, "smolvla", "anchor", assets),
-        env=cli_env(TQDM_DISABLE="1"),
-    )
+    res = run_main("lerobot-train", *run_flags(camera_dataset, out, "smolvla", "anchor", assets))
     assert res.returncode == 0, res.stderr[-4000:]
     cdir = out / "continual"
     cfg = read(cdir / "config.json")

@@ -352,19 +352,26 @@ def preprocess(ds, pre, indices) -> dict:
 
 
 def train_briefly(policy, batch: dict, steps: int, lr: float = 3e-3, batch_size: int = 16, seed: int = 0):
-    """A few Adam steps of the policy's own loss on rows of ``batch`` (a preprocessed dataset batch)."""
+    """A few Adam steps of the policy's own loss on rows of ``batch`` (a preprocessed dataset batch).
+
+    The same policy whatever ran before: the rows come from a generator seeded with ``seed``, and the
+    policy's own noise and time draws (``forward`` samples them from the global RNG) from the global RNG
+    seeded with ``seed`` inside ``torch.random.fork_rng``, so the caller's global RNG state is left as it was.
+    """
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.Adam(params, lr=lr)
     gen = torch.Generator().manual_seed(seed)
     n = len(batch["action"])
     policy.train()
-    for _ in range(steps):
-        rows = torch.randint(0, n, (batch_size,), generator=gen)
-        sub = {k: v[rows] for k, v in batch.items() if isinstance(v, torch.Tensor)}
-        loss, _ = policy.forward(sub)
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for _ in range(steps):
+            rows = torch.randint(0, n, (batch_size,), generator=gen)
+            sub = {k: v[rows] for k, v in batch.items() if isinstance(v, torch.Tensor)}
+            loss, _ = policy.forward(sub)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
     policy.eval()
     return policy
 

@@ -1,19 +1,24 @@
 """Policy adapters: the only code that touches a policy's internals.
 
 ``make_adapter(policy)`` picks the adapter from the policy's LeRobot type name (``policy.name``, e.g.
-``"diffusion"``). Adapters register in ``ADAPTERS`` (name -> dotted path of the class), which keeps this
-module light: nothing heavy (torch policies, transformers) is imported until an adapter is built.
+``"diffusion"``) in the adapter registry (:mod:`lerobot_anchors.adapters.registry`): one
+:class:`~lerobot_anchors.adapters.registry.AdapterSpec` per policy type (the adapter class as a dotted path,
+its default step-2 rule, the modules it needs and how to install them), built in or declared by another
+package in the ``lerobot_anchors.adapters`` entry-point group. This module stays light: nothing heavy
+(torch policies, transformers, a third-party adapter's module) is imported until an adapter is built.
 
-* ``diffusion``: :class:`~lerobot_anchors.adapters.diffusion.DiffusionAdapter` (LeRobot's base install).
+* ``diffusion``: :class:`~lerobot_anchors.adapters.diffusion.DiffusionAdapter`; needs diffusers, the
+  ``[diffusion]`` extra (LeRobot's own ``diffusion`` extra).
 * ``pi0``, ``pi05``, ``smolvla``: the flow-matching VLAs (:mod:`lerobot_anchors.adapters.flow`); they need
-  the ``[vla]`` extra (LeRobot's ``pi`` and ``smolvla`` extras). :func:`adapter_dependency_error` says,
-  before any policy is built, what is missing for a policy type.
+  the ``[vla]`` extra (LeRobot's ``pi`` and ``smolvla`` extras).
+
+:func:`adapter_dependency_error` says, before any policy is built, what is missing for a policy type.
+``ADAPTERS``, ``DEFAULT_DISAGREEMENT_THRESHOLD`` and ``ADAPTER_REQUIREMENTS`` are read-only views of the
+registry by policy type (third-party adapters included).
 """
 
 from __future__ import annotations
 
-import importlib
-import importlib.util
 from typing import TYPE_CHECKING, Any
 
 from .base import (
@@ -25,73 +30,81 @@ from .base import (
     deterministic_augmentations,
     unwrap_policy,
 )
+from .registry import (
+    ENTRY_POINT_GROUP,
+    AdapterLoadError,
+    AdapterSpec,
+    SpecView,
+    adapter_spec,
+    adapter_types,
+    reload_adapters,
+)
 
 if TYPE_CHECKING:
     from torch import nn
 
 #: LeRobot policy type name -> "module:Class" of its adapter.
-ADAPTERS: dict[str, str] = {
-    "diffusion": "lerobot_anchors.adapters.diffusion:DiffusionAdapter",
-    "pi0": "lerobot_anchors.adapters.pi0:PI0Adapter",
-    "pi05": "lerobot_anchors.adapters.pi0:PI05Adapter",
-    "smolvla": "lerobot_anchors.adapters.smolvla:SmolVLAAdapter",
-}
+ADAPTERS: SpecView = SpecView("ADAPTERS", lambda spec: spec.target)
 
 #: Default step-2 rule (``--continual.miner.disagreement_threshold``) per policy type.
 #: ``heldout`` (mu + 2 sigma on held-out old-task frames) is the paper's rule for policies trained from
 #: scratch; ``top_share`` (the top ``disagreement_top_share`` of the overlap set) is its VLA setting
 #: (Appendix "VLA Experiment Details": pi0.5 keeps no validation set, so the top 10 % by disagreement).
-DEFAULT_DISAGREEMENT_THRESHOLD: dict[str, str] = {
-    "diffusion": "heldout",
-    "pi0": "top_share",
-    "pi05": "top_share",
-    "smolvla": "top_share",
-}
+DEFAULT_DISAGREEMENT_THRESHOLD: SpecView = SpecView(
+    "DEFAULT_DISAGREEMENT_THRESHOLD", lambda spec: spec.disagreement_threshold
+)
 
 #: Python modules an adapter's policy type needs beyond LeRobot's base install, and the extra with them.
-ADAPTER_REQUIREMENTS: dict[str, tuple[tuple[str, ...], str]] = {
-    "pi0": (("transformers", "scipy"), "vla"),
-    "pi05": (("transformers", "scipy"), "vla"),
-    "smolvla": (("transformers", "num2words"), "vla"),
-}
+ADAPTER_REQUIREMENTS: SpecView = SpecView(
+    "ADAPTER_REQUIREMENTS", lambda spec: (spec.requires, spec.extra or "")
+)
 
 __all__ = [
     "ADAPTERS",
     "ADAPTER_REQUIREMENTS",
     "DEFAULT_DISAGREEMENT_THRESHOLD",
+    "ENTRY_POINT_GROUP",
     "AdapterBase",
+    "AdapterLoadError",
+    "AdapterSpec",
     "DiffusionAdapter",
     "GeneratorLike",
     "adapter_dependency_error",
+    "adapter_spec",
+    "adapter_types",
     "PolicyAdapter",
     "check_level",
     "chunk_disagreement",
     "deterministic_augmentations",
     "encode_frames",
     "make_adapter",
+    "reload_adapters",
     "unwrap_policy",
 ]
+
+
+def _supported() -> str:
+    return ", ".join(sorted(adapter_types()))
 
 
 def adapter_dependency_error(policy_type: str) -> str | None:
     """``None`` if ``policy_type`` has an adapter whose dependencies import; otherwise why not, and the fix.
 
-    Cheap (``importlib.util.find_spec``, nothing is imported), so config validation can call it before any
-    data is read.
+    Cheap (``importlib.util.find_spec``, nothing of the adapter is imported; a third-party spec's module is
+    loaded), so config validation can call it before any data is read.
     """
-    if policy_type not in ADAPTERS:
-        supported = ", ".join(sorted(ADAPTERS))
+    try:
+        spec = adapter_spec(policy_type)
+    except AdapterLoadError as e:
+        return str(e)
+    if spec is None:
         return (
             f"policy type {policy_type!r} has no adapter (the latent/disagreement/per-frame-loss interface "
-            f"the mining samplers need); supported policy types: {supported}"
+            f"the mining samplers need); supported policy types: {_supported()}"
         )
-    modules, extra = ADAPTER_REQUIREMENTS.get(policy_type, ((), ""))
-    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    missing = spec.missing()
     if missing:
-        return (
-            f"policy type {policy_type!r} needs {', '.join(missing)} (not installed): "
-            f"pip install 'lerobot_policy_anchors[{extra}]'"
-        )
+        return f"policy type {policy_type!r} needs {', '.join(missing)} (not installed): {spec.install_command()}"
     return None
 
 
@@ -103,14 +116,17 @@ def make_adapter(policy: nn.Module) -> PolicyAdapter:
     """
     inner = unwrap_policy(policy)
     name = getattr(inner, "name", None)
-    if not isinstance(name, str) or name not in ADAPTERS:
-        supported = ", ".join(sorted(ADAPTERS))
+    try:
+        spec = adapter_spec(name) if isinstance(name, str) else None
+    except AdapterLoadError as e:
+        raise TypeError(f"no policy adapter for {type(inner).__name__}: {e}") from e
+    if spec is None:
         raise TypeError(
             f"no policy adapter for {type(inner).__name__} (policy type {name!r}); supported policy types: "
-            f"{supported}. Pass a LeRobot policy of one of these types (e.g. --policy.type=diffusion)"
+            f"{_supported()}. Pass a LeRobot policy of one of these types (e.g. --policy.type=diffusion), or "
+            f"install a package that declares an adapter for it (entry-point group {ENTRY_POINT_GROUP!r})"
         )
-    module, cls = ADAPTERS[name].split(":")
-    return getattr(importlib.import_module(module), cls)(inner)
+    return spec.load()(inner)
 
 
 def __getattr__(name: str) -> Any:

@@ -66,6 +66,8 @@ logging.getLogger("faiss.loader").setLevel(logging.WARNING)
 _REFERENCE_RNG = 0xA1
 # ... and of the step-3 recall-probe sample of old frames.
 _STEP3_PROBE_RNG = 0xA2
+# ... and of the order in which frames with equal scores are ranked (see :func:`rank_scores`).
+_RANK_TIES_RNG = 0xA3
 # Upper bound on the number of float32 entries of one (batch x reference) distance block: 2^24 floats
 # = 64 MiB, so the step-1 memory stays bounded whatever ``batch_size`` and ``reference_size`` are.
 _MAX_BLOCK_ELEMENTS = 1 << 24
@@ -75,6 +77,21 @@ _CHUNK_ELEMENTS = 1 << 22
 _KMEANS_N_INIT = 8
 
 EMPTY_DISAGREEMENT_FALLBACK = "empty disagreement set: used the overlap set"
+
+
+def rank_scores(scores: np.ndarray, seed: int) -> np.ndarray:
+    """Positions of ``scores`` from the most anchor-like (lowest) to the least, NaN last.
+
+    Frames with equal scores are ranked in a random order drawn from ``default_rng([seed,
+    _RANK_TIES_RNG])``, not by position: duplicated observations (an episode's first frames, a robot at
+    rest) get identical scores, and a stable sort would always rank the earliest task's copies first. The
+    ranking stays a pure function of (scores, seed); the miner passes its own seed (derived from the run
+    seed and the boundary), and everything that re-ranks the same scores (the samplers' continuation of a
+    short ``anchor_indices``, the anchor set of the concentration metric) calls this with the same seed.
+    """
+    scores = np.asarray(scores, dtype=np.float64).reshape(-1)
+    tie_order = np.random.default_rng([int(seed), _RANK_TIES_RNG]).permutation(len(scores))
+    return tie_order[np.argsort(scores[tie_order], kind="stable")].astype(np.int64)
 
 
 @dataclass
@@ -434,7 +451,8 @@ def mine_anchors(
         reference_size: above this many old frames, the step-1 quantiles are computed over a seeded
             random subsample of this size (the nearest distance is searched over all old frames).
         batch_size: frames per distance block / FAISS query batch (memory is bounded per batch).
-        seed: seeds the reference subsample, k-means, and the IVF training and probe samples.
+        seed: seeds the reference subsample, k-means, the IVF training and probe samples, and the order
+            of old frames with equal scores in the ranking (:func:`rank_scores`).
         progress: show tqdm bars.
         index: the step-1 nearest-neighbour and step-3 kNN searches: ``"flat"`` (exact), ``"ivf"``, or
             ``"auto"``: exact while a search costs at most ``anchors.index.FLAT_MAX_WORK`` multiply-adds,
@@ -667,7 +685,7 @@ def mine_anchors(
             progress=progress,
         )
     records.append(rec.to_dict())
-    ranking = np.argsort(scores, kind="stable").astype(np.int64)
+    ranking = rank_scores(scores, seed)  # equal scores in a seeded random order, not by position
     if n_anchors is not None:
         n_keep = int(n_anchors)
     elif anchor_share is not None:

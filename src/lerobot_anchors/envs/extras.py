@@ -5,6 +5,9 @@ real-robot setup does not pull MuJoCo. Registering the env types costs nothing (
 *using* a suite, or ``--env.conditioning=language``, checks its extra first, while the command line is
 parsed, and stops before any work with the exact command to run. The check uses
 ``importlib.util.find_spec``, which locates a package without importing it.
+
+Which suite needs which extra is the suite table's business (``envs/common.py``: ``SuiteSpec.extra``); this
+module only knows what each extra provides. ``language`` is not a suite: it is ``--env.conditioning``'s.
 """
 
 from __future__ import annotations

@@ -42,6 +42,7 @@ __all__ = [
     "summarize_runs",
     "task_conflict_nbt",
     "top_anchor_overlap",
+    "top_anchor_set",
     "top_conflict_pairs",
 ]
 
@@ -253,6 +254,10 @@ def task_conflict_nbt(c: Any, task_order: Sequence[str], pairs: Sequence[tuple[s
 # --------------------------------------------------------------------------------------------------------
 # Memory Anchor Concentration (paper B.5)
 # --------------------------------------------------------------------------------------------------------
+# Purpose constant of the order of buffer items with equal sample counts: ``default_rng([seed, 0xC1])``.
+_COUNT_TIES_RNG = 0xC1
+
+
 def anchor_concentration(
     buffer_indices: Any,
     past_indices: Any,
@@ -262,13 +267,24 @@ def anchor_concentration(
     top_anchor_share: float = 0.1,
     most_sampled_share: float = 0.4,
     higher_is_anchor: bool = False,
+    tie_seed: int = 0,
+    count_tie_seed: int | None = None,
 ) -> float:
     """Memory Anchor Concentration: share of the top anchors in the most-sampled part of a buffer (B.5).
 
     Definition used here: let ``A`` be the ``floor(top_anchor_share * P)`` past frames (at least one) with
-    the best mining score among the ``P`` past frames (ties broken by position in ``past_indices``), and ``S`` the ``ceil(most_sampled_share * M)`` buffer items
-    sampled most often during training (ties broken by buffer order). The metric is ``|S in A| / |S|``,
-    counting each buffer item (duplicates included).
+    the best mining score among the ``P`` past frames, and ``S`` the ``ceil(most_sampled_share * M)``
+    buffer items sampled most often during training. The metric is ``|S in A| / |S|``, counting each
+    buffer item (duplicates included).
+
+    Ties are broken by seeded draws, never by position: frames with equal scores are ranked as the miner
+    ranks them (:func:`lerobot_anchors.anchors.miner.rank_scores` with ``tie_seed``; pass the
+    ``MiningResult.seed``, and ``A`` is then the head of the very ranking AnchorER took its anchors
+    from), and buffer items with equal sample counts in a random order seeded by ``count_tie_seed``
+    (default ``tie_seed``). A stable sort would put the earliest past frames (the first task's, which
+    also come first in a sorted buffer) into ``A`` and ``S`` whenever scores or counts tie, e.g. for the
+    uniformly replayed buffer of MIR at a tiny budget. Both seeds derive from the run seed and the task,
+    so the metric stays a pure function of (seed, task).
 
     Without ``sample_counts`` the whole buffer is used as ``S``. The paper notes that the 40 % cut only
     matters for MIR: the other methods sample their buffer uniformly, so in expectation the most-sampled
@@ -285,6 +301,9 @@ def anchor_concentration(
         top_anchor_share: fraction of past frames that count as top anchors (paper: 0.1).
         most_sampled_share: fraction of the buffer kept as the most-sampled part (paper: 0.4).
         higher_is_anchor: set True if larger scores mean more anchor-like.
+        tie_seed: seed of the order of equal scores (the mining's seed, ``MiningResult.seed``).
+        count_tie_seed: seed of the order of equal sample counts (default ``tie_seed``); pass the same
+            value for every mining of one buffer so that they all measure the same most-sampled part.
     """
     buf = np.asarray(buffer_indices)
     past = np.asarray(past_indices)
@@ -308,16 +327,13 @@ def anchor_concentration(
             raise ValueError(f"`{name}` must be in (0, 1]; got {share!r}")
 
     # Top anchors by rank among scored frames; NaN scores sort last so they never count as anchors.
-    key = -scores if higher_is_anchor else scores
-    key = np.where(np.isnan(key), np.inf, key)
-    n_scored = int(np.isfinite(scores).sum())
-    if n_scored == 0:
+    if not np.isfinite(scores).any():
         raise ValueError("`past_scores` are all NaN; mine anchors for the past frames first")
     # floor (not round): a removal experiment that drops floor/round/ceil(10 %) of the best frames then
     # always drops all of A, so its buffer scores exactly 0 whatever rounding the sampler uses.
-    n_top = max(1, math.floor(top_anchor_share * past.size + 1e-9))
-    n_top = min(n_top, n_scored)
-    anchor_set = past[np.argsort(key, kind="stable")[:n_top]]
+    anchor_set = top_anchor_set(
+        past, -scores if higher_is_anchor else scores, top_anchor_share, tie_seed=tie_seed
+    )
 
     # The most-sampled part of the buffer.
     if sample_counts is None:
@@ -331,7 +347,9 @@ def anchor_concentration(
         if not np.isfinite(counts).all() or (counts < 0).any():
             raise ValueError("`sample_counts` must be finite and non-negative")
         n_sel = max(1, math.ceil(most_sampled_share * buf.size))
-        selected = buf[np.argsort(-counts, kind="stable")[:n_sel]]
+        seed = tie_seed if count_tie_seed is None else count_tie_seed
+        tie_order = np.random.default_rng([int(seed), _COUNT_TIES_RNG]).permutation(buf.size)
+        selected = buf[tie_order[np.argsort(-counts[tie_order], kind="stable")][:n_sel]]
 
     missing = ~np.isin(selected, past)
     if missing.any():
@@ -342,27 +360,42 @@ def anchor_concentration(
     return float(np.isin(selected, anchor_set).mean())
 
 
-def _top_anchor_set(past: np.ndarray, scores: np.ndarray, share: float) -> np.ndarray:
-    """The ``floor(share * P)`` (at least one) best-scored past frames, as in :func:`anchor_concentration`."""
-    key = np.where(np.isnan(scores), np.inf, scores)
+def top_anchor_set(past_indices: Any, scores: Any, share: float = 0.1, *, tie_seed: int = 0) -> np.ndarray:
+    """The ``floor(share * P)`` (at least one) best-scored (lowest) past frames, as in
+    :func:`anchor_concentration`: NaN never counts, equal scores are ranked as the miner ranks them
+    (:func:`lerobot_anchors.anchors.miner.rank_scores` seeded by ``tie_seed``), not by position."""
+    from lerobot_anchors.anchors.miner import rank_scores
+
+    past = np.asarray(past_indices)
+    scores = np.asarray(scores, dtype=np.float64)
     n_top = min(max(1, math.floor(share * past.size + 1e-9)), int(np.isfinite(scores).sum()))
-    return past[np.argsort(key, kind="stable")[:n_top]]
+    return past[rank_scores(np.where(np.isnan(scores), np.inf, scores), tie_seed)[:n_top]]
 
 
-def top_anchor_overlap(past_indices: Any, scores_a: Any, scores_b: Any, *, top_anchor_share: float = 0.1) -> float:
+def top_anchor_overlap(
+    past_indices: Any,
+    scores_a: Any,
+    scores_b: Any,
+    *,
+    top_anchor_share: float = 0.1,
+    tie_seed_a: int = 0,
+    tie_seed_b: int = 0,
+) -> float:
     """Jaccard overlap of the top-``top_anchor_share`` anchor sets of two minings of the same past.
 
     Why: the concentration against an independent mining is only informative if the two minings agree
     on what an anchor is more than chance (a uniformly random pair of 10 % sets overlaps ~0.05); this
     number says how reproducible the anchor set is under a new reference subsample, held-out resample and
-    probe noise.
+    probe noise. ``tie_seed_a`` / ``tie_seed_b``: the two minings' seeds (equal scores, see
+    :func:`top_anchor_set`).
     """
     past = np.asarray(past_indices)
     a = np.asarray(scores_a, dtype=np.float64)
     b = np.asarray(scores_b, dtype=np.float64)
     if a.shape != past.shape or b.shape != past.shape:
         raise ValueError(f"both score arrays must align with `past_indices` {past.shape}; got {a.shape}, {b.shape}")
-    sa, sb = _top_anchor_set(past, a, top_anchor_share), _top_anchor_set(past, b, top_anchor_share)
+    sa = top_anchor_set(past, a, top_anchor_share, tie_seed=tie_seed_a)
+    sb = top_anchor_set(past, b, top_anchor_share, tie_seed=tie_seed_b)
     union = np.union1d(sa, sb).size
     return float(np.intersect1d(sa, sb).size / union) if union else float("nan")
 
@@ -376,6 +409,9 @@ def concentrations(
     sample_counts: Any = None,
     top_anchor_share: float = 0.1,
     most_sampled_share: float = 0.4,
+    building_tie_seed: int = 0,
+    independent_tie_seed: int = 0,
+    count_tie_seed: int = 0,
 ) -> dict[str, float | None]:
     """A buffer's anchor concentration against the mining that built it and against an independent one.
 
@@ -384,6 +420,8 @@ def concentrations(
     held-out resample and probe noise) it scores only as much as its anchors are reproducible. Keys:
     ``anchor_concentration`` (building mining, None without one), ``anchor_concentration_independent``
     (None without one), ``top_anchor_overlap`` (Jaccard of the two top anchor sets, None unless both).
+    Ties: ``building_tie_seed`` / ``independent_tie_seed`` are the two minings' seeds (equal scores),
+    ``count_tie_seed`` orders equal sample counts, the same for both so they measure the same part.
     """
     out: dict[str, float | None] = {
         "anchor_concentration": None,
@@ -392,16 +430,28 @@ def concentrations(
     }
     if len(np.asarray(buffer_indices)) == 0:
         return out
-    kw = dict(sample_counts=sample_counts, top_anchor_share=top_anchor_share, most_sampled_share=most_sampled_share)
+    kw = dict(
+        sample_counts=sample_counts,
+        top_anchor_share=top_anchor_share,
+        most_sampled_share=most_sampled_share,
+        count_tie_seed=count_tie_seed,
+    )
     if building_scores is not None:
-        out["anchor_concentration"] = anchor_concentration(buffer_indices, past_indices, building_scores, **kw)
+        out["anchor_concentration"] = anchor_concentration(
+            buffer_indices, past_indices, building_scores, tie_seed=building_tie_seed, **kw
+        )
     if independent_scores is not None:
         out["anchor_concentration_independent"] = anchor_concentration(
-            buffer_indices, past_indices, independent_scores, **kw
+            buffer_indices, past_indices, independent_scores, tie_seed=independent_tie_seed, **kw
         )
     if building_scores is not None and independent_scores is not None:
         out["top_anchor_overlap"] = top_anchor_overlap(
-            past_indices, building_scores, independent_scores, top_anchor_share=top_anchor_share
+            past_indices,
+            building_scores,
+            independent_scores,
+            top_anchor_share=top_anchor_share,
+            tie_seed_a=building_tie_seed,
+            tie_seed_b=independent_tie_seed,
         )
     return out
 

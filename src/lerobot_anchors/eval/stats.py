@@ -10,23 +10,35 @@ Why each piece exists
   with enough points to mean anything, but its points are not independent (tasks of one run share a
   policy), so we also report the *per-run* SEM (one value per run). Both are given; neither replaces a
   paired comparison.
-* **Paired comparisons.** Two conditions trained on the same task order and seed share everything but
-  the replay buffer, so the difference of their metric run by run removes the order/seed variance,
-  which is far larger than the effect of the buffer. :func:`paired_difference` takes both conditions'
-  per-run values keyed by ``(order, seed)`` and gives an interval on the mean paired difference:
-  a seeded percentile bootstrap, or an exact sign-flip permutation interval (test inversion).
+* **Paired comparisons, exact at small n.** Two conditions trained on the same task order and seed share
+  everything but the replay buffer, so the difference of their metric run by run removes the order/seed
+  variance, which is far larger than the effect of the buffer. :func:`paired_difference` takes both
+  conditions' per-run values keyed by ``(order, seed)`` and, by default, runs the **exact sign-flip
+  permutation test** (all ``2**n`` sign vectors up to ``n = 20``, a seeded Monte-Carlo sample beyond) with
+  its interval by **test inversion** (:func:`permutation_mean_interval`). Why not the percentile
+  bootstrap: at the studies' n (3-18 pairs) it is far too narrow (in a seeded null simulation it
+  excludes 0 in ~24 % of cases at n = 3, ~13 % at n = 6, ~9 % at n = 12 against a nominal 5 %), while
+  the sign-flip test holds its level for any symmetric null at every n (the test's own assumption: with
+  no effect, the two conditions of a pair are exchangeable, so a paired difference is as likely to be
+  +d as -d). Its price is honesty at tiny n: with ``n <= 5`` pairs no p-value can be below 5 %, and the
+  interval is (-inf, inf). The bootstrap stays available (``method="bootstrap"``) for comparison only.
 * **Wilson intervals.** One matrix entry is a success rate over ``n`` episodes; Wilson's interval is
   well-behaved at 0 and 1, where the normal approximation collapses to zero width.
-* **Spearman with a bootstrap interval**, to validate a forgetting forecast against the forgetting
-  measured at the same boundary (:func:`boundary_forgetting`).
-* **Conflict pairs from reference runs only.** Choosing the pairs on the runs that are then scored
-  biases the comparison in favour of whichever condition the pairs were chosen on (its largest
-  deltas are, in part, its noise). :func:`select_conflict_pairs` refuses scored runs.
+* **Spearman with a bootstrap interval and a permutation p-value**, to validate a forgetting forecast
+  against the forgetting measured at the same boundary (:func:`boundary_forgetting`), over **distinct**
+  forecasts only (:func:`distinct_forecast_points`): runs that share the policy a forecast was made
+  from share the forecast, and counting it once per run would inflate n.
+* **Conflict pairs by cross-fitting.** Choosing the pairs on the runs that are then scored biases the
+  comparison (a run's largest deltas are, in part, its own noise), and a separate set of reference runs
+  costs a third more training. :func:`cross_fit_conflict_pairs` chooses the top-k pairs for the runs of
+  each seed on the baseline condition's runs of the *other* seeds (leave-one-seed-out), so no run is
+  ever scored with pairs chosen on itself.
 * :func:`reading` turns an interval into the only two words a results page may use.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
 import math
@@ -43,25 +55,33 @@ from lerobot_anchors.eval.metrics import top_conflict_pairs
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "CROSS_FIT",
     "ConflictPairs",
     "Estimate",
+    "ForecastRecord",
     "Interval",
     "PairedComparison",
     "RunRecord",
     "boundary_forgetting",
     "bootstrap_mean_interval",
+    "conflict_fold",
+    "cross_fit_conflict_pairs",
+    "distinct_forecast_points",
     "paired_difference",
     "per_run_sem",
     "per_task_sem",
     "permutation_mean_interval",
     "reading",
-    "select_conflict_pairs",
+    "signflip_p_value",
     "spearman",
     "spearman_interval",
+    "spearman_permutation_p",
     "wilson_interval",
 ]
 
-EXACT_PERMUTATION_MAX_N = 16  # 2**16 sign vectors; above, a seeded Monte-Carlo sample of them
+# All 2**n sign vectors up to n = 20 (~1 M, a few MB of bounds, well under a second): the studies' 18
+# pairs are exact. Above, a seeded Monte-Carlo sample of them.
+EXACT_PERMUTATION_MAX_N = 20
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -93,6 +113,7 @@ class Interval:
     level: float
     method: str
     n: int
+    p_value: float | None = None  # the test at 0, where the method has one (the permutation test)
 
     def excludes_zero(self) -> bool:
         return bool(self.low > 0.0 or self.high < 0.0)
@@ -105,6 +126,7 @@ class Interval:
             "level": self.level,
             "method": self.method,
             "n": self.n,
+            **({"p_value": _f(self.p_value)} if self.p_value is not None else {}),
         }
 
 
@@ -213,71 +235,139 @@ def bootstrap_mean_interval(
     return Interval(mean, float(lo), float(hi), level, "bootstrap", n)
 
 
-def _sign_matrix(n: int, n_perm: int, seed: int) -> tuple[np.ndarray, bool]:
-    if n <= EXACT_PERMUTATION_MAX_N:
-        return np.array(list(itertools.product((1.0, -1.0), repeat=n))), True
+@functools.lru_cache(maxsize=24)
+def _exact_masks(n: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """All ``2**n`` sign vectors as 0/1 float masks (1 = +1) with their counts of +1, in chunks of 32 768
+    rows (cached: the null simulations and a study's many comparisons ask for the same few n)."""
+    total = 1 << n
+    bits = np.arange(n, dtype=np.int64)
+    chunk = 1 << 15
+    out = []
+    for start in range(0, total, chunk):
+        m = ((np.arange(start, min(start + chunk, total), dtype=np.int64)[:, None] >> bits) & 1).astype(np.float64)
+        k = m.sum(axis=1)
+        m.flags.writeable = False
+        k.flags.writeable = False
+        out.append((m, k))
+    return tuple(out)
+
+
+def _sign_masks(
+    n: int, n_perm: int, seed: int, exact_max_n: int
+) -> tuple[Sequence[tuple[np.ndarray, np.ndarray]], int, bool]:
+    """The sign vectors of the test as (0/1 mask, count of +1) chunks: all ``2**n`` when
+    ``n <= exact_max_n``, else ``n_perm`` seeded draws whose first row is the observed assignment (all +1),
+    so the Monte-Carlo p-value counts the observation itself and stays valid."""
+    if n <= exact_max_n:
+        return _exact_masks(n), 1 << n, True
     rng = np.random.default_rng(seed)
-    signs = rng.choice((1.0, -1.0), size=(int(n_perm), n))
-    signs[0] = 1.0  # the observed assignment is always part of the reference set
-    return signs, False
+    masks = rng.integers(0, 2, size=(int(n_perm), n)).astype(np.float64)
+    masks[0] = 1.0
+    return [(masks, masks.sum(axis=1))], int(n_perm), False
 
 
-def _signflip_p(d: np.ndarray, signs: np.ndarray, delta: float) -> float:
-    x = d - delta
-    observed = abs(x.mean())
-    stats = np.abs(signs @ x) / x.size
-    return float(np.mean(stats >= observed - 1e-12))
+def _flip_intervals(d: np.ndarray, masks: Sequence[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """For every sign vector ``s``, the shifts ``delta`` at which ``|s . (d - delta)| >= |sum(d - delta)|``.
+
+    With ``P``/``N`` the positions ``s`` keeps/flips and ``A = |P| (mean_P - delta)``,
+    ``B = |N| (mean_N - delta)``, the condition ``|A - B| >= |A + B|`` is ``A * B <= 0``: ``delta`` lies
+    between the two subset means. So each sign vector counts for the closed interval
+    ``[min(mean_P, mean_N), max(mean_P, mean_N)]`` (the whole line for ``s = +-1``), every interval holds
+    the sample mean, and the test's p-value at ``delta`` is the share of intervals that contain it: it
+    falls monotonically on either side of the mean, so the non-rejected shifts form one interval whose
+    ends are order statistics of these bounds (exact, no scan).
+    """
+    lows, highs = [], []
+    total = float(d.sum())
+    for m, k in masks:
+        sum_p = m @ d
+        with np.errstate(divide="ignore", invalid="ignore"):
+            mean_p = sum_p / k
+            mean_n = (total - sum_p) / (d.size - k)
+        whole = (k == 0) | (k == d.size)
+        lows.append(np.where(whole, -np.inf, np.minimum(mean_p, mean_n)))
+        highs.append(np.where(whole, np.inf, np.maximum(mean_p, mean_n)))
+    return np.concatenate(lows), np.concatenate(highs)
+
+
+def _prepare_signflip(values, n_perm, seed, exact_max_n):
+    arr = _finite(values)
+    n = int(arr.size)
+    masks, total, exact = _sign_masks(n, n_perm, seed, exact_max_n)
+    lows, highs = _flip_intervals(arr, masks)
+    method = "permutation (exact)" if exact else f"permutation ({total} seeded sign flips)"
+    return arr, lows, highs, total, method
+
+
+def signflip_p_value(
+    values: Sequence[float],
+    delta: float = 0.0,
+    *,
+    n_perm: int = 100_000,
+    seed: int = 0,
+    exact_max_n: int | None = None,
+) -> float:
+    """Two-sided sign-flip permutation p-value of ``mean(values) = delta`` (statistic ``|mean(d - delta)|``).
+
+    Exact (all ``2**n`` sign vectors) for ``n <= exact_max_n`` (default :data:`EXACT_PERMUTATION_MAX_N`),
+    else over ``n_perm`` seeded draws that include the observed assignment. NaN/None values are dropped;
+    NaN when nothing is left. The smallest attainable value is ``2 / 2**n`` (exact): 0.25 at ``n = 3``.
+    """
+    exact_max_n = EXACT_PERMUTATION_MAX_N if exact_max_n is None else int(exact_max_n)
+    arr, lows, highs, total, _ = _prepare_signflip(values, n_perm, seed, exact_max_n)
+    if arr.size == 0:
+        return float("nan")
+    return _p_at(arr, lows, highs, total, float(delta))
+
+
+def _tolerance(arr: np.ndarray) -> float:
+    """Rounding slack of a subset mean: exact ties (a subset summing to ``delta``) must count as ties."""
+    return 1e-12 * max(1.0, float(np.abs(arr).max()) if arr.size else 1.0)
+
+
+def _p_at(arr: np.ndarray, lows: np.ndarray, highs: np.ndarray, total: int, delta: float) -> float:
+    eps = _tolerance(arr)
+    return float(np.count_nonzero((lows <= delta + eps) & (delta - eps <= highs)) / total)
 
 
 def permutation_mean_interval(
-    values: Sequence[float], *, level: float = 0.95, n_perm: int = 20_000, seed: int = 0
+    values: Sequence[float],
+    *,
+    level: float = 0.95,
+    n_perm: int = 100_000,
+    seed: int = 0,
+    exact_max_n: int | None = None,
 ) -> Interval:
     """Sign-flip permutation interval on the mean of paired differences, by inverting the test.
 
-    The interval is the set of shifts ``delta`` for which the two-sided sign-flip test of
-    ``mean(d - delta) = 0`` is not rejected at ``1 - level`` (exact: all ``2**n`` sign vectors for
-    ``n <= 16``, else a seeded Monte-Carlo sample). With ``n`` pairs the smallest attainable p-value is
-    ``2 / 2**n``; when that is above ``1 - level`` (``n <= 5`` at 95 %) no shift can be rejected and the
-    interval is (-inf, inf), which is the honest answer. The bounds are found by scanning outward from
-    the mean and bisecting the first rejected shift (precision ~1e-9 of the data range).
+    The interval is the set of shifts ``delta`` at which the two-sided sign-flip test of
+    ``mean(d - delta) = 0`` is not rejected at ``1 - level`` (rejected: ``p <= 1 - level``). Exact for
+    ``n <= exact_max_n`` (default :data:`EXACT_PERMUTATION_MAX_N` = 20, i.e. up to ~1 M sign vectors, which
+    covers the studies' 18 pairs), else over ``n_perm`` seeded Monte-Carlo sign vectors. The bounds are
+    computed in closed form (see :func:`_flip_intervals`): order statistics of subset means, so the interval
+    excludes 0 exactly when the test at 0 rejects (``Interval.p_value`` is that test's p-value). With ``n``
+    pairs the smallest attainable p-value is ``2 / 2**n``; when that is above ``1 - level`` (``n <= 5`` at
+    95 %) no shift can be rejected and the interval is (-inf, inf), which is the honest answer.
     """
     level = _check_level(level)
-    arr = _finite(values)
+    exact_max_n = EXACT_PERMUTATION_MAX_N if exact_max_n is None else int(exact_max_n)
+    arr, lows, highs, total, method = _prepare_signflip(values, n_perm, seed, exact_max_n)
     n = int(arr.size)
     if n == 0:
         return Interval(float("nan"), float("nan"), float("nan"), level, "permutation", 0)
     mean = float(arr.mean())
-    signs, exact = _sign_matrix(n, n_perm, seed)
-    method = "permutation (exact)" if exact else f"permutation ({len(signs)} sign flips)"
-    alpha = 1.0 - level
-    if 2.0 / len(signs) > alpha + 1e-12 or n < 2:
-        return Interval(mean, -math.inf, math.inf, level, method, n)
-    # scan scale: the data's range, or (all differences equal) the size of the mean
-    span = max(float(arr.max() - arr.min()), abs(mean), 1e-9)
-
-    def bound(direction: float) -> float:
-        inside = mean
-        step = span / 50.0
-        outside = None
-        for k in range(1, 10_000):
-            cand = mean + direction * step * k
-            if _signflip_p(arr, signs, cand) <= alpha:
-                outside = cand
-                break
-            inside = cand
-        if outside is None:
-            return direction * math.inf
-        for _ in range(60):
-            mid = (inside + outside) / 2.0
-            if _signflip_p(arr, signs, mid) <= alpha:
-                outside = mid
-            else:
-                inside = mid
-            if abs(outside - inside) < 1e-9 * span:
-                break
-        return float(inside)
-
-    return Interval(mean, bound(-1.0), bound(1.0), level, method, n)
+    p0 = _p_at(arr, lows, highs, total, 0.0)
+    # not rejected at delta <=> (intervals holding delta) > alpha * total <=> >= k of them
+    k = math.floor((1.0 - level) * total + 1e-9) + 1
+    if k > total:
+        return Interval(mean, -math.inf, math.inf, level, method, n, p_value=p0)
+    low = float(np.partition(lows, k - 1)[k - 1])  # k-th smallest lower end
+    high = float(-np.partition(-highs, k - 1)[k - 1])  # k-th largest upper end
+    # a bound that is 0 up to rounding (a subset of the differences sums to 0) is 0: the interval then
+    # touches 0, and agrees with the test at 0, which counts that tie as not rejected
+    eps = _tolerance(arr)
+    low, high = (0.0 if abs(low) <= eps else low), (0.0 if abs(high) <= eps else high)
+    return Interval(mean, low, high, level, method, n, p_value=p0)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -287,9 +377,10 @@ def paired_difference(
     a: Mapping[Hashable, float | None],
     b: Mapping[Hashable, float | None],
     *,
-    method: str = "bootstrap",
+    method: str = "permutation",
     level: float = 0.95,
     n_boot: int = 10_000,
+    n_perm: int = 100_000,
     seed: int = 0,
 ) -> PairedComparison:
     """Interval on the mean of ``a[k] - b[k]`` over the keys (e.g. ``(order, seed)``) both conditions have.
@@ -299,13 +390,16 @@ def paired_difference(
 
     Args:
         a, b: per-run values of the two conditions, keyed by what makes two runs a pair.
-        method: ``"bootstrap"`` (seeded percentile bootstrap of the paired differences) or
-            ``"permutation"`` (exact sign-flip test inversion, see :func:`permutation_mean_interval`).
+        method: ``"permutation"`` (default: the exact sign-flip test and its interval by test inversion,
+            :func:`permutation_mean_interval`; holds its level at every n) or ``"bootstrap"`` (seeded
+            percentile bootstrap of the paired differences; too narrow at small n, kept for comparison).
+        n_boot, n_perm: resamples of the bootstrap / Monte-Carlo sign flips (the latter only above
+            :data:`EXACT_PERMUTATION_MAX_N` pairs).
     """
     if not isinstance(a, Mapping) or not isinstance(b, Mapping):
         raise ValueError("`a` and `b` must be dicts {pair key (e.g. (order, seed)): value}")
     if method not in ("bootstrap", "permutation"):
-        raise ValueError(f"`method` must be 'bootstrap' or 'permutation'; got {method!r}")
+        raise ValueError(f"`method` must be 'permutation' or 'bootstrap'; got {method!r}")
 
     def ok(v: Any) -> bool:
         return v is not None and math.isfinite(float(v))
@@ -315,7 +409,7 @@ def paired_difference(
     if method == "bootstrap":
         interval = bootstrap_mean_interval(diffs, level=level, n_boot=n_boot, seed=seed)
     else:
-        interval = permutation_mean_interval(diffs, level=level, seed=seed)
+        interval = permutation_mean_interval(diffs, level=level, n_perm=n_perm, seed=seed)
     return PairedComparison(
         interval=interval,
         keys=keys,
@@ -377,17 +471,16 @@ def wilson_interval(successes: int | float, n: int, *, level: float = 0.95) -> I
 # rank correlation (forecast validation)
 # --------------------------------------------------------------------------------------------------------
 def _rank(x: np.ndarray) -> np.ndarray:
-    """Ranks 1..n with ties given their average rank."""
+    """Ranks 1..n with ties given their average rank (vectorised: the bootstrap calls it thousands of times)."""
     order = np.argsort(x, kind="stable")
-    ranks = np.empty(x.size, dtype=np.float64)
     sx = x[order]
-    i = 0
-    while i < x.size:
-        j = i
-        while j + 1 < x.size and sx[j + 1] == sx[i]:
-            j += 1
-        ranks[order[i : j + 1]] = (i + j) / 2.0 + 1.0
-        i = j + 1
+    new_group = np.empty(x.size, dtype=bool)
+    new_group[:1] = True
+    new_group[1:] = sx[1:] != sx[:-1]
+    starts = np.flatnonzero(new_group)
+    ends = np.append(starts[1:], x.size) - 1
+    ranks = np.empty(x.size, dtype=np.float64)
+    ranks[order] = ((starts + ends) / 2.0 + 1.0)[np.cumsum(new_group) - 1]
     return ranks
 
 
@@ -463,7 +556,92 @@ def boundary_forgetting(c: Any, n: int, *, reference: str = "previous") -> dict[
 
 
 # --------------------------------------------------------------------------------------------------------
-# conflict pairs from reference runs
+# forecast validation: one point per distinct forecast
+# --------------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ForecastRecord:
+    """One boundary's forecast in one run, with the forgetting measured there.
+
+    ``forecast`` and ``measured`` map an old task's position in ``tasks`` to the mining report's forecast
+    and to ``Delta_{i,n} = c[i, n-1] - c[i, n]`` (:func:`boundary_forgetting`).
+    """
+
+    condition: str
+    order: int
+    seed: int
+    boundary: int
+    tasks: Sequence[str]
+    forecast: Mapping[int, float]
+    measured: Mapping[int, float]
+
+
+def distinct_forecast_points(records: Iterable[ForecastRecord], *, decimals: int = 9) -> list[dict[str, Any]]:
+    """One (forecast, measured) point per distinct forecast of an old task, not one per run.
+
+    A forecast is made from the policy before the boundary, so every condition whose runs share that
+    policy (at boundary 1: all conditions of one order and seed, which start from the same task 0) has
+    the same forecast; counting it once per run would count one forecast ~6 times and inflate n. Records
+    are grouped by ``(order, seed, boundary)`` and the forecast vector (rounded to ``decimals``); each
+    group gives one point per old task, whose measured value is the mean of the group's measured deltas
+    (the runs differ in their buffers, so in what they forgot, not in what was forecast). Each point
+    says how many runs and which conditions it stands for.
+    """
+    groups: dict[tuple, list[ForecastRecord]] = {}
+    for r in records:
+        vector = tuple(sorted((int(i), round(float(v), decimals)) for i, v in r.forecast.items()))
+        groups.setdefault((int(r.order), int(r.seed), int(r.boundary), vector), []).append(r)
+    points = []
+    for (order, seed, boundary, vector), rs in sorted(groups.items(), key=lambda kv: repr(kv[0])):
+        for i, _ in vector:
+            measured = [float(r.measured[i]) for r in rs if i in r.measured and math.isfinite(float(r.measured[i]))]
+            if not measured:
+                continue
+            tasks = rs[0].tasks
+            points.append(
+                {
+                    "order": order,
+                    "seed": seed,
+                    "boundary": boundary,
+                    "task_index": i,
+                    "label": f"{tasks[i]} <- {tasks[boundary]}" if boundary < len(tasks) else str(i),
+                    "forecast": float(rs[0].forecast[i]),
+                    "measured": float(np.mean(measured)),
+                    "measured_per_run": measured,
+                    "conditions": sorted({r.condition for r in rs}),
+                }
+            )
+    return points
+
+
+def spearman_permutation_p(
+    x: Sequence[float], y: Sequence[float], *, n_perm: int = 10_000, seed: int = 0
+) -> float:
+    """Two-sided permutation p-value of Spearman's rho (``y`` shuffled against ``x``, seeded).
+
+    ``(1 + #{|rho_perm| >= |rho|}) / (1 + n_perm)``: a valid p-value at any n, beside the bootstrap
+    interval (which, like every percentile bootstrap, is too narrow at small n). NaN when rho is.
+    """
+    xa = np.asarray([np.nan if v is None else v for v in x], dtype=np.float64)
+    ya = np.asarray([np.nan if v is None else v for v in y], dtype=np.float64)
+    if xa.shape != ya.shape or xa.ndim != 1:
+        raise ValueError(f"`x` and `y` must be 1-D and the same length; got {xa.shape} and {ya.shape}")
+    keep = np.isfinite(xa) & np.isfinite(ya)
+    xa, ya = xa[keep], ya[keep]
+    rho = spearman(xa, ya)
+    if math.isnan(rho):
+        return float("nan")
+    rx, ry = _rank(xa), _rank(ya)
+    rx -= rx.mean()
+    ry -= ry.mean()
+    denom = math.sqrt(float(rx @ rx) * float(ry @ ry))
+    rng = np.random.default_rng(seed)
+    perms = rng.permuted(np.broadcast_to(ry, (int(n_perm), ry.size)), axis=1)
+    rhos = perms @ rx / denom
+    return float((1 + np.count_nonzero(np.abs(rhos) >= abs(rho) - 1e-12)) / (1 + int(n_perm)))
+
+
+# --------------------------------------------------------------------------------------------------------
+# conflict pairs by cross-fitting
 # --------------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class RunRecord:
@@ -483,16 +661,27 @@ class RunRecord:
     c: Any
 
 
+CROSS_FIT = ("seed", "run")
+
+
+def conflict_fold(order: int, seed: int, by: str = "seed") -> Hashable:
+    """The fold a run at ``(order, seed)`` is scored in: its seed (``by="seed"``, leave-one-seed-out) or
+    the run itself (``by="run"``, leave-one-run-out, for studies with a single seed)."""
+    if by not in CROSS_FIT:
+        raise ValueError(f"`by` must be one of {CROSS_FIT}; got {by!r}")
+    return int(seed) if by == "seed" else (int(order), int(seed))
+
+
 @dataclass(frozen=True)
 class ConflictPairs:
-    """The conflict pairs chosen for one budget, their reference mean Delta, and whether fewer than asked."""
+    """The conflict pairs that score the runs of one fold, chosen on the selection runs of the others."""
 
-    budget: str
+    fold: Hashable
     pairs: list[tuple[str, str]]
     scores: list[float]
     n_requested: int
     n_available: int
-    reference_runs: list[tuple[str, int, int]]  # (condition, order, seed)
+    selection_runs: list[tuple[str, int, int]]  # (condition, order, seed): never a run of ``fold``
 
     @property
     def fewer_than_requested(self) -> bool:
@@ -500,73 +689,74 @@ class ConflictPairs:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "budget": self.budget,
+            "fold": list(self.fold) if isinstance(self.fold, tuple) else self.fold,
             "pairs": [list(p) for p in self.pairs],
-            "reference_mean_delta": [_f(s) for s in self.scores],
+            "selection_mean_delta": [_f(s) for s in self.scores],
             "n_requested": self.n_requested,
             "n_available": self.n_available,
             "fewer_than_requested": self.fewer_than_requested,
-            "reference_runs": [list(r) for r in self.reference_runs],
+            "selection_runs": [list(r) for r in self.selection_runs],
         }
 
 
-def select_conflict_pairs(
-    reference_runs: Sequence[RunRecord],
-    scored_runs: Sequence[RunRecord],
+def _mean_deltas(pairs: Sequence[tuple[str, str]], mats: Sequence[tuple[np.ndarray, list[str]]]) -> list[float]:
+    scores = []
+    for old, new in pairs:
+        ds = []
+        for c, tasks in mats:
+            if old in tasks and new in tasks and tasks.index(old) < tasks.index(new):
+                j = tasks.index(new)
+                d = c[tasks.index(old), j - 1] - c[tasks.index(old), j]
+                if math.isfinite(d):
+                    ds.append(d)
+        scores.append(float(np.mean(ds)) if ds else float("nan"))
+    return scores
+
+
+def cross_fit_conflict_pairs(
+    selection_runs: Sequence[RunRecord],
+    folds: Iterable[Hashable] | None = None,
     *,
-    n: int = 6,
-    reference_sampler: str = "random",
-) -> dict[str, ConflictPairs]:
-    """The top-``n`` task-conflict pairs per budget, chosen on independent RandER reference runs only.
+    n: int = 2,
+    by: str = "seed",
+) -> dict[Hashable, ConflictPairs]:
+    """The top-``n`` task-conflict pairs for each fold, each chosen on the selection runs of the OTHER folds.
 
-    Checks, before choosing anything, that every reference run is a ``reference_sampler`` (RandER) run
-    and that no reference run shares a training seed with any scored run (the pairs would otherwise be
-    chosen partly on the noise of the runs they then score). Pairs are ranked by their mean
-    ``Delta_{i,j}`` over the reference runs of the same budget (:func:`metrics.top_conflict_pairs`);
-    where fewer than ``n`` pairs exist (a 3-task suite has 3 per order, 6 over all orders), all are
-    returned and ``fewer_than_requested`` says so.
+    The paper chooses the most conflicting ``(old, new)`` pairs on base-ER (RandER) runs and scores
+    task-conflict NBT on them. On a 3-task suite there are only 6 ordered pairs, so "top 6" is all of them
+    (a reweighted NBT); the point is the few most conflicting, ``n`` = 1-2. Choosing them on the very runs
+    they then score would favour those runs' noise, and separate reference runs cost training, so the
+    choice is cross-fitted: with ``by="seed"`` (default) the pairs that score the runs of seed ``s`` are
+    ranked (:func:`metrics.top_conflict_pairs`, mean ``Delta`` over the runs where a pair occurs) on the
+    selection runs (the baseline condition's runs, all orders) of every seed but ``s``. ``by="run"``
+    leaves out only the run at the same ``(order, seed)``, for single-seed studies (weaker: runs of one
+    seed may share a cloned task 0).
 
-    Returns ``{budget: ConflictPairs}`` for every budget that has reference runs.
+    Args:
+        selection_runs: finished runs of the baseline condition (RandER at the comparison's budget).
+        folds: the folds to choose pairs for (``conflict_fold`` of every scored run); default: the
+            selection runs' own folds. A fold no selection run belongs to uses all of them.
+        n: pairs to keep per fold; fewer when fewer occur (flagged).
+        by: ``"seed"`` or ``"run"`` (see :func:`conflict_fold`).
+
+    Returns ``{fold: ConflictPairs}``; a fold with no other selection run gets no pairs (``pairs == []``),
+    so its runs have no conflict NBT rather than one chosen on themselves.
     """
-    if not reference_runs:
-        raise ValueError("`reference_runs` is empty: train RandER reference runs with their own seeds first")
-    bad = [r.condition for r in reference_runs if r.sampler != reference_sampler]
-    if bad:
-        raise ValueError(
-            f"reference runs must be `{reference_sampler}` (RandER) runs; got {sorted(set(bad))}"
-        )
-    scored_seeds = {r.seed for r in scored_runs}
-    shared = sorted({r.seed for r in reference_runs} & scored_seeds)
-    if shared:
-        raise ValueError(
-            f"reference runs share training seeds {shared} with the scored runs; give the reference runs "
-            "their own seeds so the conflict pairs are chosen independently of what they score"
-        )
-    by_budget: dict[str, list[RunRecord]] = {}
-    for r in reference_runs:
-        by_budget.setdefault(str(r.budget), []).append(r)
-    out: dict[str, ConflictPairs] = {}
-    for budget, runs in sorted(by_budget.items()):
-        mats = [(np.asarray(r.c, dtype=np.float64), list(r.tasks)) for r in runs]
-        pairs = top_conflict_pairs(mats, n=n)
-        # the mean Delta of each chosen pair over the references (recomputed for the page)
-        scores = []
-        for old, new in pairs:
-            ds = []
-            for c, tasks in mats:
-                if old in tasks and new in tasks and tasks.index(old) < tasks.index(new):
-                    j = tasks.index(new)
-                    d = c[tasks.index(old), j - 1] - c[tasks.index(old), j]
-                    if math.isfinite(d):
-                        ds.append(d)
-            scores.append(float(np.mean(ds)) if ds else float("nan"))
-        n_available = len({p for c, tasks in mats for p in itertools.combinations(tasks, 2)})
-        out[budget] = ConflictPairs(
-            budget=budget,
-            pairs=[tuple(p) for p in pairs],
-            scores=scores,
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"`n` (conflict pairs per fold) must be a positive int, e.g. 2; got {n!r}")
+    fold_of = {id(r): conflict_fold(r.order, r.seed, by) for r in selection_runs}
+    wanted = {fold_of[id(r)] for r in selection_runs} if folds is None else set(folds)
+    out: dict[Hashable, ConflictPairs] = {}
+    for fold in sorted(wanted, key=repr):
+        train = [r for r in selection_runs if fold_of[id(r)] != fold]
+        mats = [(np.asarray(r.c, dtype=np.float64), list(r.tasks)) for r in train if r.c is not None]
+        pairs = [tuple(p) for p in top_conflict_pairs(mats, n=int(n))] if mats else []
+        out[fold] = ConflictPairs(
+            fold=fold,
+            pairs=pairs,
+            scores=_mean_deltas(pairs, mats),
             n_requested=int(n),
-            n_available=n_available,
-            reference_runs=[(r.condition, r.order, r.seed) for r in runs],
+            n_available=len({p for _, tasks in mats for p in itertools.combinations(tasks, 2)}),
+            selection_runs=[(r.condition, r.order, r.seed) for r in train],
         )
     return out

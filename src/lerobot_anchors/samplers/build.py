@@ -6,8 +6,8 @@ The strategy (see :mod:`lerobot_anchors.samplers.registry`) turns that past, a
 :class:`~lerobot_anchors.samplers.budget.Budget` and whatever it needs (a mining result, the policy) into a
 :class:`~lerobot_anchors.samplers.manifest.BufferManifest`.
 
-Randomness is derived from ``np.random.default_rng([seed, task_index, purpose])`` (FixedER: the task that
-ended instead of ``task_index``), so every rank and every rerun builds the same buffer.
+Randomness is derived from ``np.random.default_rng([seed, task_index, purpose])`` (FixedER: each past
+task instead of ``task_index``), so every rank and every rerun builds the same buffer.
 """
 
 from __future__ import annotations
@@ -53,6 +53,9 @@ def build_boundary(strategy: ReplayStrategy, b: Boundary) -> BufferManifest:
             sampler=strategy.name, seed=b.seed, task_index=b.task_index, budget=b.budget, n_past=len(past)
         )
     manifest = strategy.build(b)
+    if b.batch_size is not None and b.replay_share is not None:
+        plan = strategy.replay_plan(int(b.batch_size), float(b.replay_share), len(manifest))
+        manifest.meta["replay_plan"] = plan.to_dict()
     logger.info(
         "%s buffer at boundary %d: %d frames %s", strategy.name, b.task_index, len(manifest), manifest.counts()
     )
@@ -70,6 +73,8 @@ def build_manifest(
     mining: MiningResult | None = None,
     total_tasks: int | None = None,
     tools: PolicyTools | None = None,
+    batch_size: int | None = None,
+    replay_share: float | None = None,
     **options: Any,
 ) -> BufferManifest:
     """Build the replay buffer for training task ``task_index`` from the past frames.
@@ -80,11 +85,14 @@ def build_manifest(
         budget: buffer size (see :class:`Budget`); more than the past holds is an error.
         seed: the run seed; with ``task_index`` it fixes every draw.
         task_index: the current task's position in the training order (the boundary).
-        previous: this strategy's manifest of the previous boundary (FixedER and GSS extend it).
+        previous: this strategy's manifest of the previous boundary (GSS extends it, FixedER checks it).
         mining: the miner's result over ``past`` (``scores`` / ``anchor_indices`` are positions into
             ``past.indices``); required by the mining strategies.
-        total_tasks: tasks in the run; FixedER needs it for ``frames`` / ``episodes`` budgets.
+        total_tasks: tasks in the run (for strategies that plan over the whole run; the built-ins do not
+            need it).
         tools: the policy, for strategies that need it (GSS).
+        batch_size / replay_share: the training batch and ``--continual.replay_share``; with both, the
+            manifest records the strategy's replay plan (``meta["replay_plan"]``).
         **options: fields of the strategy's options dataclass (e.g. ``anchor_share=0.1`` for ``anchor``).
 
     An empty past (boundary 0) yields an empty manifest for every strategy.
@@ -113,5 +121,7 @@ def build_manifest(
         previous=previous,
         mining=mining,
         tools=tools,
+        batch_size=batch_size,
+        replay_share=replay_share,
     )
     return build_boundary(cls(opts), b)

@@ -86,6 +86,8 @@ def build_buffer(ctx: RunContext, n: int, previous: BufferManifest | None):
             previous=strategy.own(previous),
             mining=mining if strategy.needs_mining else None,
             tools=ctx.policy_tools() if strategy.needs_adapter else None,
+            batch_size=ctx.cfg.batch_size,
+            replay_share=cc.replay_share,
         )
         manifest = build_boundary(strategy, boundary)
         maybe_crash("mining", n)
@@ -109,7 +111,14 @@ def write_buffer_stats(ctx: RunContext, n: int, manifest, past, mining, sample_c
     from lerobot_anchors.eval.metrics import anchor_concentration
 
     conc = (
-        anchor_concentration(manifest.indices, past.indices, mining.scores, sample_counts=sample_counts)
+        anchor_concentration(
+            manifest.indices,
+            past.indices,
+            mining.scores,
+            sample_counts=sample_counts,
+            tie_seed=mining.seed,  # equal scores are ranked as the mining that built the buffer ranks them
+            count_tie_seed=mining.seed,
+        )
         if len(manifest)
         else float("nan")
     )

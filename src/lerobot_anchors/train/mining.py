@@ -427,7 +427,12 @@ def record_independent_concentration(
         if ctx.is_main and building is not None:
             ind = read_json(path)
             ind["top_anchor_overlap"] = top_anchor_overlap(
-                past.indices, building.scores, result.scores, top_anchor_share=TOP_ANCHOR_SHARE
+                past.indices,
+                building.scores,
+                result.scores,
+                top_anchor_share=TOP_ANCHOR_SHARE,
+                tie_seed_a=building.seed,
+                tie_seed_b=result.seed,
             )
             atomic_write_json(path, ind, indent=None)
         ctx.accelerator.wait_for_everyone()
@@ -450,7 +455,16 @@ def record_independent_concentration(
     stats = read_json(stats_path) if stats_path.exists() else {
         "task_index": n, "size": len(manifest), "counts": manifest.counts()
     }  # fmt: skip
-    conc = concentrations(manifest.indices, past.indices, None, ind_scores, sample_counts=sample_counts)
+    conc = concentrations(
+        manifest.indices,
+        past.indices,
+        None,
+        ind_scores,
+        sample_counts=sample_counts,
+        independent_tie_seed=int(ind.get("miner_seed", 0)),
+        # equal replay counts are ordered as the building mining's buffer_stats orders them
+        count_tie_seed=task_seed(ctx.seed, n, RngPurpose.MINER),
+    )
     stats["anchor_concentration_independent"] = conc["anchor_concentration_independent"]
     stats["top_anchor_overlap"] = ind.get("top_anchor_overlap")
     stats["independent_concentration_over"] = "most-replayed 40 %" if sample_counts is not None else "whole buffer"

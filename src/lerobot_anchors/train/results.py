@@ -12,6 +12,7 @@ import torch
 
 from lerobot_anchors.train.context import RunContext
 from lerobot_anchors.train.state import STATE_FILE, RunState, maybe_crash
+from lerobot_anchors.train.tracking import log_evaluation
 from lerobot_anchors.utils import RngPurpose, atomic_write_json, read_json, task_seed
 
 logger = logging.getLogger(__name__)
@@ -68,10 +69,7 @@ def evaluate(ctx: RunContext, state: RunState, n: int, *, out_dir=None) -> RunSt
             results["heldout_loss"] = losses
         maybe_crash("eval", n)
         atomic_write_json((out_dir or ctx.task_dir(n)) / "eval.json", results)
-        if ctx.tracker:
-            log = {f"success/{t}": r["success"] for t, r in results.get("success", {}).items()}
-            log.update({f"heldout_loss/{t}": v for t, v in results.get("heldout_loss", {}).items()})
-            ctx.tracker.log_dict({**log, "after_task": n}, state.global_step, mode="eval")
+        log_evaluation(ctx, state, n, results)  # per-task success, held-out losses, the matrices so far
         state.evaluated[n] = True
         state.save(state_path(ctx))
         write_results(ctx, state)

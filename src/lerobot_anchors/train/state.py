@@ -162,6 +162,7 @@ def recover_last_checkpoint(out: Path) -> Path | None:
     back to the newest complete checkpoint. Returns the checkpoint ``last`` now points at, or None when
     the run has none. Never lets a run whose state says a task is trained restart from fresh weights.
     """
+    upgrade_task_checkpoint_links(out)
     last = out / "checkpoints" / "last"
     if last.exists() and _complete_checkpoint(last) is not None:
         return last.resolve()
@@ -381,8 +382,92 @@ class SafeStop:
         return flag
 
 
+#: Longest slug of a task-named checkpoint link (``task_<NN>_<slug>``).
+TASK_SLUG_LEN = 40
+#: Hex digits of the task string's hash that end a shortened slug.
+TASK_HASH_LEN = 6
+
+
+#: Words a shortened slug leaves out first (they rarely tell two instructions apart).
+_FILLER_WORDS = frozenset(
+    "a an the and then to of on in into onto it its at with from for by as".split()
+)
+
+
+def task_slug(task: str, max_len: int = TASK_SLUG_LEN) -> str:
+    """A file-name slug of ``task`` that tells long tasks apart, a function of the task string alone.
+
+    Up to ``max_len`` characters the slug is the task's words joined by ``_`` (the names every run so far
+    wrote). A longer task loses its filler words ("the", "and", "on", ...), and if still too long keeps its
+    first and its last words around ``__``; it always ends with a short hash of the whole string:
+    ``pick_up_block__high_left_shelf_78a15b``. Why not cut at ``max_len`` (as before): instructions of one
+    family share a long prefix ("pick up the block and hold it high on the ..."), so two cut slugs differed
+    only by the task index. The last words are usually what differs, and the hash keeps two tasks that
+    differ elsewhere distinct. Only the task string goes in, so the name is the same on every rank and
+    after a resume.
+    """
+    import hashlib
+    import re
+
+    slug = re.sub(r"[^a-zA-Z0-9]+", "_", task).strip("_").lower() or "task"
+    if len(slug) <= max_len:
+        return slug
+    digest = hashlib.sha1(task.encode("utf-8")).hexdigest()[:TASK_HASH_LEN]
+    budget = max_len - TASK_HASH_LEN - 1  # "<words>_<hash>"
+    words = [w for w in slug.split("_") if w not in _FILLER_WORDS] or slug.split("_")
+    if len("_".join(words)) <= budget:
+        return f"{'_'.join(words)}_{digest}"
+    head: list[str] = []
+    for w in words:  # about half of the budget for the leading words ...
+        if len("_".join([*head, w])) > budget // 2:
+            break
+        head.append(w)
+    if not head:  # one huge first word: its first characters
+        return f"{'_'.join(words)[:budget].rstrip('_')}_{digest}"
+    rest = budget - len("_".join(head)) - 2  # "__" between head and tail
+    tail: list[str] = []
+    for w in reversed(words[len(head) :]):  # ... the rest for the words at the end
+        if len("_".join([w, *tail])) > rest:
+            break
+        tail.insert(0, w)
+    words_part = "_".join(head) + ("__" + "_".join(tail) if tail else "")
+    return f"{words_part}_{digest}"
+
+
 def task_checkpoint_name(n: int, task: str) -> str:
     """``task_01_push_the_block_to_the_right``: the link to task n's final checkpoint (for lerobot-eval)."""
+    return f"task_{n:02d}_{task_slug(task)}"
+
+
+def legacy_task_checkpoint_name(n: int, task: str) -> str:
+    """The link name runs before :func:`task_slug` wrote: the slug cut at 40 characters."""
     from lerobot_anchors.utils import slugify
 
     return f"task_{n:02d}_{slugify(task)}"
+
+
+def upgrade_task_checkpoint_links(out: Path) -> list[str]:
+    """Add today's name next to each task-named link an older run wrote under the cut slug.
+
+    A run directory written before :func:`task_slug` has ``checkpoints/task_<NN>_<first 40 chars>``; a resume
+    looks the finished tasks up by :func:`task_checkpoint_name` (e.g. the final-policy push), so the new name
+    is linked to the same checkpoint (read from the checkpoint's own continual state). The old link stays:
+    scripts of the user may name it. Returns the names added.
+    """
+    root = out / "checkpoints"
+    if not root.is_dir():
+        return []
+    added = []
+    for link in sorted(root.glob("task_[0-9][0-9]_*")):
+        if not link.is_symlink():
+            continue
+        info = _complete_checkpoint(link)
+        if info is None or not isinstance(info.get("task"), str):
+            continue
+        name = task_checkpoint_name(int(info["task_index"]), info["task"])
+        if name != link.name and not (root / name).exists():
+            relink_last(link.resolve(), name=name)
+            added.append(name)
+    if added:
+        logger.info("checkpoints: linked %s (the names of this version) next to the older links", ", ".join(added))
+    return added

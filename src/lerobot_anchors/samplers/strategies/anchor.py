@@ -1,6 +1,11 @@
 """``anchor``: AnchorER (the paper's method). ``ceil(anchor_share * M)`` buffer slots hold the top mined
 Memory Anchors (old frames whose observations overlap the new task's while the new task asks for other
-actions), the rest is RandER over the other past frames."""
+actions), the rest is RandER over the other past frames.
+
+The RandER fill reads RandER's own permutation of the past (:func:`~lerobot_anchors.samplers.strategies.
+random.rander_order`, common random numbers): it is the first ``M - n_anchors`` non-anchor frames of the
+stream RandER takes its ``M`` from, so every fill frame is also in RandER's buffer of the same (seed,
+task), and AnchorER differs from RandER only by the anchors and the RandER frames they displaced."""
 
 from __future__ import annotations
 
@@ -14,11 +19,10 @@ from lerobot_anchors.samplers.manifest import BufferManifest, Reason
 from lerobot_anchors.samplers.strategies.base import (
     Boundary,
     ReplayStrategy,
-    draw,
     make_manifest,
     mining_ranking,
 )
-from lerobot_anchors.utils import RngPurpose, task_rng
+from lerobot_anchors.samplers.strategies.random import first_of_order, rander_order
 
 
 @dataclass
@@ -33,23 +37,28 @@ class AnchorOptions:
 
 
 def anchor_buffer(b: Boundary, name: str, anchor_share: float, *, skip_expected: bool) -> BufferManifest:
-    """Top anchors first, then a RandER fill over the remaining past frames."""
+    """Top anchors first, then RandER's draw of the same (seed, task) with the anchors skipped."""
     n_past = len(b.past)
     m = b.budget.resolve_frames(n_past, b.past.n_episodes)
     scores, ranking = mining_ranking(name, b.mining, n_past, skip_expected=skip_expected)
     n_a = min(ceil_count(anchor_share * m), m)
     head = ranking[:n_a]
-    pool_mask = np.ones(n_past, dtype=bool)
-    pool_mask[head] = False
-    rng = task_rng(b.seed, b.task_index, RngPurpose.ANCHOR_FILL)
-    fill = draw(rng, np.arange(n_past, dtype=np.int64)[pool_mask], m - n_a)
+    order = rander_order(b.seed, b.task_index, n_past)
+    fill = first_of_order(order, m - n_a, exclude=head)
+    # What the anchors displaced: RandER's frames of this (seed, task) that AnchorER does not hold.
+    displaced = np.setdiff1d(order[:m], np.concatenate([head, fill]))
     return make_manifest(
         b,
         name,
         np.concatenate([head, fill]),
         [Reason.ANCHOR] * n_a + [Reason.RANDOM] * (m - n_a),
         scores,
-        meta={"n_frames_budget": m},
+        meta={
+            "n_frames_budget": m,
+            "fill": "RandER's permutation of this (seed, task) without the anchors (common random numbers)",
+            "n_anchors_in_rander_buffer": int(np.isin(head, order[:m]).sum()),
+            "displaced_rander_indices": b.past.indices[displaced].tolist(),
+        },
     )
 
 

@@ -62,12 +62,17 @@ class Boundary:
     seed: int
     task_index: int
     total_tasks: int | None = None
-    # This strategy's own manifest from the previous boundary (FixedER and GSS extend it), else None.
+    # This strategy's own manifest from the previous boundary (GSS extends it, FixedER checks it), else None.
     previous: BufferManifest | None = None
     # The miner's result over ``past`` (positions into past.indices), when the strategy needs mining.
     mining: MiningResult | None = None
     # The policy (adapter, module, batch builder), when the strategy needs it.
     tools: PolicyTools | None = None
+    # The training batch size and --continual.replay_share, when known: the manifest then records the
+    # strategy's replay plan for this buffer (meta["replay_plan"]: how many frames each batch replays and
+    # how they are chosen, e.g. that MIR cannot select from a buffer no larger than its replay part).
+    batch_size: int | None = None
+    replay_share: float | None = None
 
 
 @dataclass(frozen=True)
@@ -84,6 +89,23 @@ class ReplayPlan:
     n_current: int
     n_replay: int
     selects: bool = False
+    #: How the replay part is chosen, as a short code for manifests and study tables (``as_drawn`` by
+    #: default; MIR: ``mir_selects``, ``mir_candidates_capped`` or ``mir_no_selection``).
+    selection: str = "as_drawn"
+    #: One sentence saying what the plan does, e.g. why a selecting strategy cannot select.
+    note: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe form, recorded in the manifest's ``meta["replay_plan"]`` when the batch is known."""
+        return {
+            "batch_size": int(self.batch_size),
+            "replay_share": float(self.replay_share),
+            "n_current": int(self.n_current),
+            "n_replay": int(self.n_replay),
+            "selects": bool(self.selects),
+            "selection": self.selection,
+            "note": self.note,
+        }
 
 
 @dataclass
@@ -154,8 +176,17 @@ class ReplayStrategy:
     # -- hook 2 (optional): what each step replays ----------------------------------------------------
 
     def replay_plan(self, batch_size: int, replay_share: float, buffer_size: int) -> ReplayPlan:
+        """How each batch is drawn. The default, which every strategy's replay count must equal (the same
+        share of each batch for every baseline): ``round(replay_share * batch_size)`` replay frames
+        (half up; none from an empty buffer), drawn by the batch sampler."""
         n_replay = 0 if buffer_size == 0 else min(batch_size, math.floor(replay_share * batch_size + 0.5))
-        return ReplayPlan(batch_size, replay_share, batch_size - n_replay, n_replay)
+        return ReplayPlan(
+            batch_size,
+            replay_share,
+            batch_size - n_replay,
+            n_replay,
+            note=f"{n_replay} of {batch_size} frames per batch replay the {buffer_size}-frame buffer as drawn",
+        )
 
     def select_replay(self, step: StepReplay) -> np.ndarray:
         """Global indices of the replay frames this step trains on (default: the candidates as drawn)."""
@@ -222,8 +253,9 @@ def mining_ranking(name: str, mining: MiningResult | None, n_past: int, *, skip_
     """The miner's scores and a full ranking of past positions, best anchor first.
 
     The ranking starts with ``mining.anchor_indices`` (the miner's own order) and continues with the
-    remaining positions by ascending score (stable, ties by position), so a miner called with a small
-    ``n_anchors`` still ranks everything.
+    remaining positions as the miner ranks them (ascending score, equal scores in the order seeded by
+    ``mining.seed``: :func:`lerobot_anchors.anchors.miner.rank_scores`), so a miner called with a small
+    ``n_anchors`` still ranks everything, exactly as one called without it.
     """
     if mining is None:
         raise ValueError(
@@ -254,7 +286,9 @@ def mining_ranking(name: str, mining: MiningResult | None, n_past: int, *, skip_
         raise ValueError("mining.anchor_indices contains duplicates.")
     if len(head) == n_past:
         return scores, head
+    from lerobot_anchors.anchors.miner import rank_scores
+
     taken = np.zeros(n_past, dtype=bool)
     taken[head] = True
-    order = np.argsort(scores, kind="stable")
+    order = rank_scores(scores, int(getattr(mining, "seed", 0)))
     return scores, np.concatenate([head, order[~taken[order]]])

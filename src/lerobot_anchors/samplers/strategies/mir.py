@@ -5,12 +5,25 @@ buffer frames per batch, and the step keeps the ``r`` whose loss would rise most
 on the current-task part of the batch. The virtual update uses the optimizer's current learning rate and
 the parameters are restored bit-exactly afterwards (copied, not un-stepped). Losses come from the
 adapter's ``loss_per_sample`` with per-frame noise, so "before" and "after" differ only by the update.
+
+Every batch replays as many frames as RandER's (``round(replay_share * batch_size)``, the same share for
+every baseline). What MIR can select depends on the buffer, and the plan says which case a run is in
+(:attr:`ReplayPlan.selection`, logged and recorded in the manifest's ``meta["replay_plan"]``):
+
+* ``mir_selects``: ``candidates x r`` distinct buffer frames per batch, the ``r`` most interfered kept.
+* ``mir_candidates_capped``: the buffer has fewer than ``candidates x r`` frames but more than ``r``:
+  each batch's candidates are the whole buffer and MIR keeps ``r`` of them (fewer than ``candidates``
+  per slot).
+* ``mir_no_selection``: the buffer holds at most ``r`` frames (e.g. 8-15 frames at a 1 % budget against
+  32 replay slots of a 64-frame batch), or ``candidates`` is 1: there is nothing to choose, so MIR
+  replays ``r`` buffer frames per batch exactly as RandER does (the same batches, no virtual update). A
+  MIR result at such a budget is RandER's, and is reported as such.
 """
 
 from __future__ import annotations
 
-import math
-from dataclasses import dataclass
+import logging
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -25,12 +38,21 @@ from lerobot_anchors.samplers.strategies.base import (
 from lerobot_anchors.samplers.strategies.random import random_buffer
 from lerobot_anchors.utils import RngPurpose, task_seed
 
+logger = logging.getLogger(__name__)
+
+#: :attr:`ReplayPlan.selection` codes of MIR (see the module docstring).
+MIR_SELECTS = "mir_selects"
+MIR_CANDIDATES_CAPPED = "mir_candidates_capped"
+MIR_NO_SELECTION = "mir_no_selection"
+
 
 @dataclass
 class MIROptions:
     """Options of MIR (``--continual.mir.*``)."""
 
-    # Candidates drawn from the buffer per replay slot (C in the MIR paper); the step keeps 1 in C.
+    # Candidates drawn from the buffer per replay slot (C in the MIR paper); the step keeps 1 in C. At
+    # most the whole buffer is drawn; a buffer no larger than the replay part of a batch leaves nothing to
+    # select, and MIR then replays as RandER does (recorded as replay_plan.selection=mir_no_selection).
     candidates: int = 4
 
     def validate(self, prefix: str) -> None:
@@ -101,12 +123,39 @@ class MIR(ReplayStrategy):
         return random_buffer(b, self.name)
 
     def replay_plan(self, batch_size: int, replay_share: float, buffer_size: int) -> ReplayPlan:
-        if buffer_size == 0:
-            return super().replay_plan(batch_size, replay_share, buffer_size)
-        n_replay = int(math.floor(replay_share * batch_size + 0.5))
-        n_current = batch_size - n_replay
-        n_cand = min(n_replay * self.options.candidates, buffer_size)
-        return ReplayPlan(n_current + n_cand, n_cand / (n_current + n_cand), n_current, n_replay, selects=True)
+        plan = super().replay_plan(batch_size, replay_share, buffer_size)  # RandER's replay count
+        r, c = plan.n_replay, int(self.options.candidates)
+        if r == 0:
+            return plan
+        n_cand = min(r * c, buffer_size)
+        if n_cand <= r:
+            note = (
+                f"MIR selects nothing: {r} replay slots x candidates={c} = {r * c} candidates >= the "
+                f"{buffer_size}-frame buffer, which is no larger than the {r} frames a batch replays; "
+                f"each batch replays {r} buffer frames as RandER does"
+            )
+            logger.warning("%s.", note)
+            return replace(plan, selection=MIR_NO_SELECTION, note=note)
+        if n_cand < r * c:
+            selection = MIR_CANDIDATES_CAPPED
+            note = (
+                f"MIR candidates capped at the {buffer_size}-frame buffer ({r} x {c} = {r * c} asked): each "
+                f"batch keeps the {r} most interfered of the whole buffer ({n_cand / r:.2f} per slot)"
+            )
+        else:
+            selection = MIR_SELECTS
+            note = f"MIR keeps the {r} most interfered of {n_cand} candidates per batch ({c} per slot)"
+        logger.info("%s.", note)
+        n_current = plan.n_current
+        return ReplayPlan(
+            n_current + n_cand,
+            n_cand / (n_current + n_cand),
+            n_current,
+            r,
+            selects=True,
+            selection=selection,
+            note=note,
+        )
 
     def select_replay(self, step: StepReplay) -> np.ndarray:
         t = step.tools

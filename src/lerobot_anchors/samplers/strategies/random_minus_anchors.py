@@ -1,5 +1,11 @@
 """``random_minus_anchors``: the removal experiment (paper §5.1): RandER after excluding the top
-``ceil(removal_share * N_past)`` mined anchors from the pool. If anchors matter, removing them hurts."""
+``ceil(removal_share * N_past)`` mined anchors from the pool. If anchors matter, removing them hurts.
+
+The draw is RandER's own (common random numbers): the first ``M`` frames of RandER's permutation of
+this (seed, task) (:func:`~lerobot_anchors.samplers.strategies.random.rander_order`) that were not
+removed. Every frame of RandER's buffer that is not a removed anchor is kept, and only the removed ones
+are replaced (by the next frames of the same permutation), so the paired difference to RandER measures
+the removal, not two independent draws."""
 
 from __future__ import annotations
 
@@ -13,11 +19,10 @@ from lerobot_anchors.samplers.manifest import BufferManifest, Reason
 from lerobot_anchors.samplers.strategies.base import (
     Boundary,
     ReplayStrategy,
-    draw,
     make_manifest,
     mining_ranking,
 )
-from lerobot_anchors.utils import RngPurpose, task_rng
+from lerobot_anchors.samplers.strategies.random import first_of_order, rander_order
 
 
 @dataclass
@@ -54,21 +59,24 @@ class RandomMinusAnchors(ReplayStrategy):
         scores, ranking = mining_ranking(self.name, b.mining, n_past, skip_expected=False)
         n_rm = ceil_count(self.options.removal_share * n_past)
         removed = ranking[:n_rm]
-        pool_mask = np.ones(n_past, dtype=bool)
-        pool_mask[removed] = False
-        pool = np.arange(n_past, dtype=np.int64)[pool_mask]
-        if m > len(pool):
+        if m > n_past - n_rm:
             raise ValueError(
-                f"budget {m} frames > {len(pool)} past frames left after removing the top {n_rm} anchors; "
-                "lower --continual.buffer.budget or --continual.random_minus_anchors.removal_share."
+                f"budget {m} frames > {n_past - n_rm} past frames left after removing the top {n_rm} "
+                "anchors; lower --continual.buffer.budget or --continual.random_minus_anchors.removal_share."
             )
-        rng = task_rng(b.seed, b.task_index, RngPurpose.MINUS_ANCHORS_DRAW)
+        order = rander_order(b.seed, b.task_index, n_past)
         return make_manifest(
             b,
             self.name,
-            draw(rng, pool, m),
+            first_of_order(order, m, exclude=removed),
             [Reason.RANDOM] * m,
             scores,
             removed=np.sort(removed),
-            meta={"n_frames_budget": m, "n_removed": int(n_rm)},
+            meta={
+                "n_frames_budget": m,
+                "n_removed": int(n_rm),
+                "draw": "RandER's permutation of this (seed, task) without the removed frames (common random numbers)",
+                # How many of RandER's frames the removal replaced (the removed anchors RandER would hold).
+                "n_removed_from_rander_buffer": int(np.isin(removed, order[:m]).sum()),
+            },
         )
