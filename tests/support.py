@@ -76,6 +76,22 @@ TINY_POLICY = [
     *TRACKING_OFF,
 ]
 TINY_TASKS = ["reach the left target", "reach the right target", "reach the far target"]
+# LeRobot's ACT, small enough for CPU tests: a policy type with no built-in adapter (the third-party
+# adapter and the adapter-refusal tests), as CLI flags.
+TINY_ACT = [
+    "--policy.type=act",
+    "--policy.device=cpu",
+    "--policy.push_to_hub=false",
+    "--policy.chunk_size=4",
+    "--policy.n_action_steps=4",
+    "--policy.dim_model=16",
+    "--policy.n_heads=2",
+    "--policy.dim_feedforward=32",
+    "--policy.n_encoder_layers=1",
+    "--policy.n_decoder_layers=1",
+    "--policy.use_vae=false",
+    *TRACKING_OFF,
+]
 FETCH_SHORT = ["push_left", "push_right", "push_far"]
 
 

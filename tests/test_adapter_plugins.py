@@ -13,24 +13,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fixtures.visible import visible_package, write_dist_info
+from fixtures.visible import visible_package, write_dist, write_dist_info
+from support import TINY_ACT
 
 from lerobot_anchors import adapters as A
 from lerobot_anchors.adapters.registry import AdapterSpec
-
-TINY_ACT = [
-    "--policy.type=act",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.chunk_size=4",
-    "--policy.n_action_steps=4",
-    "--policy.dim_model=16",
-    "--policy.n_heads=2",
-    "--policy.dim_feedforward=32",
-    "--policy.n_encoder_layers=1",
-    "--policy.n_decoder_layers=1",
-    "--policy.use_vae=false",
-]
 
 
 @pytest.fixture
@@ -119,14 +106,17 @@ def test_broken_or_shadowing_entry_points_are_reported_not_fatal(tmp_path, monke
     import sys
 
     site = tmp_path / "site"
-    dist = site / "bad_adapters-0.0.1.dist-info"
-    dist.mkdir(parents=True)
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: bad-adapters\nVersion: 0.0.1\n")
-    (dist / "entry_points.txt").write_text(
-        "[lerobot_anchors.adapters]\n"
-        "broken = no_such_module_xyz:SPEC\n"
-        "diffusion = no_such_module_xyz:OTHER\n"
-        "wrongname = lerobot_anchors.adapters.registry:BUILTIN\n"
+    write_dist(
+        site,
+        "bad-adapters",
+        "0.0.1",
+        {
+            "lerobot_anchors.adapters": {
+                "broken": "no_such_module_xyz:SPEC",
+                "diffusion": "no_such_module_xyz:OTHER",
+                "wrongname": "lerobot_anchors.adapters.registry:BUILTIN",
+            }
+        },
     )
     monkeypatch.syspath_prepend(str(site))
     A.reload_adapters()
@@ -185,7 +175,7 @@ def test_the_third_party_adapter_mines_anchors_directly(toy_adapter, tiny_datase
 def test_a_continual_run_mines_with_the_third_party_adapter(toy_adapter, tiny_dataset, tmp_path):
     """``--policy.type=act --continual.sampler=anchor`` runs end to end in-process: validation accepts ACT,
     the step-2 rule comes from the spec, task 1's buffer holds mined anchors."""
-    from support import TINY_TASKS, TRACKING_OFF, run_main
+    from support import TINY_TASKS, run_main
 
     repo_id, root = tiny_dataset
     out = tmp_path / "run"
@@ -194,7 +184,6 @@ def test_a_continual_run_mines_with_the_third_party_adapter(toy_adapter, tiny_da
         f"--dataset.repo_id={repo_id}",
         f"--dataset.root={root}",
         *TINY_ACT,
-        *TRACKING_OFF,
         f"--continual.tasks=[{TINY_TASKS[0]},{TINY_TASKS[1]}]",
         "--continual.eval.enable=false",
         "--continual.sampler=anchor",

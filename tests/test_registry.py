@@ -17,9 +17,9 @@ from pathlib import Path
 
 import pytest
 from support import (
+    TINY_ACT,
     TINY_POLICY,
     TINY_TASKS,
-    TRACKING_OFF,
     cli_env,
     parse_continual_config,
     read_json,
@@ -169,20 +169,6 @@ def test_a_strategy_without_its_package_is_refused_by_name(tiny_dataset, tmp_pat
     assert not (tmp_path / "run").exists()
 
 
-TINY_ACT = [
-    "--policy.type=act",
-    "--policy.device=cpu",
-    "--policy.push_to_hub=false",
-    "--policy.chunk_size=4",
-    "--policy.n_action_steps=4",
-    "--policy.dim_model=16",
-    "--policy.n_heads=2",
-    "--policy.dim_feedforward=32",
-    "--policy.n_encoder_layers=1",
-    "--policy.n_decoder_layers=1",
-    "--policy.use_vae=false",
-    *TRACKING_OFF,
-]
 
 
 @pytest.mark.integration

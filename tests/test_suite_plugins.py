@@ -14,7 +14,7 @@ import json
 import sys
 
 import pytest
-from fixtures.visible import visible_package
+from fixtures.visible import visible_package, write_dist
 
 from lerobot_anchors.envs import common
 from lerobot_anchors.envs.common import BUILTIN_SUITES, SUITE_MODULES, SuiteSpec, make_suite, suite_specs
@@ -77,14 +77,17 @@ def test_a_third_party_suite_registers_with_lerobot_and_the_plugin(toy_suite):
 
 def test_broken_third_party_suites_are_logged_not_fatal(tmp_path, monkeypatch, caplog):
     site = tmp_path / "site"
-    dist = site / "bad_suites-0.0.1.dist-info"
-    dist.mkdir(parents=True)
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: bad-suites\nVersion: 0.0.1\n")
-    (dist / "entry_points.txt").write_text(
-        "[lerobot_anchors.suites]\n"
-        "ghost = no_such_suite_module_xyz\n"
-        "fetch_goals = no_such_suite_module_xyz\n"
-        "notaspec = lerobot_anchors.envs.common:BUILTIN_SUITES\n"
+    write_dist(
+        site,
+        "bad-suites",
+        "0.0.1",
+        {
+            "lerobot_anchors.suites": {
+                "ghost": "no_such_suite_module_xyz",
+                "fetch_goals": "no_such_suite_module_xyz",
+                "notaspec": "lerobot_anchors.envs.common:BUILTIN_SUITES",
+            }
+        },
     )
     monkeypatch.syspath_prepend(str(site))
     common.reload_suites()
