@@ -1,5 +1,5 @@
 """Which ``mujoco`` versions run *stock* gymnasium-robotics 1.4.2 and MetaWorld 3.0.0 (the table in
-``docs/suites.md``), and whether our shims in ``lerobot_anchors/compat.py`` are still needed.
+``docs/suites.md``), and whether our fixes in ``lerobot_anchors/envs/sim_fixes.py`` are still needed.
 
 ::
 
@@ -35,7 +35,7 @@ from tqdm import tqdm
 logger = logging.getLogger(__name__)
 
 REPO = Path(__file__).resolve().parents[1]
-COMPAT = REPO / "src" / "lerobot_anchors" / "compat.py"
+SIM_FIXES = REPO / "src" / "lerobot_anchors" / "envs" / "sim_fixes.py"
 DEFAULT_VERSIONS = "3.1.6,3.2.7,3.3.7,3.4.0,3.8.1,3.10.0,3.11.0,3.12.0,3.16.0,3.17.0,4.0.1,4.1.0"
 MUJOCO_DISTS = ("mujoco", "mujoco-core", "mujoco-studio", "mujoco-studio-wasm")
 
@@ -44,8 +44,8 @@ import hashlib, importlib.util, json, os, pickle, sys, warnings
 os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np
 import mujoco
-spec = importlib.util.spec_from_file_location("anchors_compat", sys.argv[1])
-compat = importlib.util.module_from_spec(spec); spec.loader.exec_module(compat)
+spec = importlib.util.spec_from_file_location("anchors_sim_fixes", sys.argv[1])
+fixes = importlib.util.module_from_spec(spec); spec.loader.exec_module(fixes)
 out = {"mujoco": mujoco.__version__, "mjNEQDATA": int(mujoco.mjNEQDATA)}
 
 def fetch_run():
@@ -64,9 +64,9 @@ try:
     out["fetch_digest"] = fetch_run(); out["fetch_stock"] = "ok"
 except Exception as e:
     out["fetch_stock"] = f"{type(e).__name__} {str(e)[:80]}".strip()
-out["joint_helpers_broken"] = compat.gymnasium_robotics_joint_helpers_broken()
+out["joint_helpers_broken"] = fixes.gymnasium_robotics_joint_helpers_broken()
 from gymnasium_robotics.utils import mujoco_utils
-patched = compat._patched_mujoco_utils()
+patched = fixes._patched_mujoco_utils()
 if not out["joint_helpers_broken"]:
     import gymnasium as gym
     env = gym.make("FetchPickAndPlace-v4").unwrapped; env.reset(seed=1)
@@ -105,9 +105,9 @@ try:
     out["metaworld_expert_steps"] = metaworld_run(); out["metaworld_stock"] = "ok"
 except Exception as e:
     out["metaworld_stock"] = f"{type(e).__name__} {str(e)[:80]}".strip()
-out["weld_fix_needed"] = compat.metaworld_weld_fix_needed()
+out["weld_fix_needed"] = fixes.metaworld_weld_fix_needed()
 if out["metaworld_stock"] != "ok":
-    compat.patch_metaworld_mocap_welds()
+    fixes.patch_metaworld_mocap_welds()
     out["metaworld_expert_steps"] = metaworld_run()
 print("PROBE " + json.dumps(out))
 """
@@ -130,7 +130,7 @@ def probe(venv: Path, version: str) -> dict:
     _pip(venv, "uninstall", "-y", *MUJOCO_DISTS)
     _pip(venv, "install", f"mujoco=={version}")
     run = subprocess.run(
-        [str(venv / "bin" / "python"), "-c", PROBE, str(COMPAT)],
+        [str(venv / "bin" / "python"), "-c", PROBE, str(SIM_FIXES)],
         capture_output=True,
         text=True,
         env={"OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "PATH": "/usr/bin:/bin"},

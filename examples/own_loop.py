@@ -68,8 +68,10 @@ def small_diffusion_policy(dataset_entry: str):
     from lerobot.policies import make_policy
     from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
 
-    repo_id, _, root = dataset_entry.partition("@")
-    meta = LeRobotDatasetMetadata(repo_id, root=root or None)
+    from lerobot_anchors.train.sources import parse_repo_at_root
+
+    repo_id, root = parse_repo_at_root(dataset_entry, flag="--dataset")
+    meta = LeRobotDatasetMetadata(repo_id, root=root)
     # Cameras: a ResNet18 trained from scratch (no download), group norm, no crop (small frames).
     camera = dict(crop_shape=None, pretrained_backbone_weights=None, use_group_norm=True, spatial_softmax_num_keypoints=8)
     cfg = DiffusionConfig(

@@ -117,10 +117,9 @@ def test_the_trainer_has_no_branch_on_a_strategy_name():
     assert not offenders, offenders
 
 
-@pytest.mark.xfail(strict=True, reason="issue 25: train -> cli imports")
 def test_the_trainer_does_not_import_the_clis():
-    """``lerobot_anchors.train`` is the library the CLIs wrap: it must not import ``lerobot_anchors.cli``
-    (today train/entry.py, train/hub.py and train/override.py import ``cli.errors``: issue 25)."""
+    """``lerobot_anchors.train`` is the library the CLIs wrap: it must not import ``lerobot_anchors.cli``.
+    The error contract both use lives beside ``errors.py`` (``lerobot_anchors.exits``)."""
     bad = sorted(
         (m, t)
         for m, deps in import_graph().items()

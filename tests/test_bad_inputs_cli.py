@@ -288,7 +288,7 @@ BUFFER_CASES = {
     "inspect_offline_repo": (
         lambda W, R: ["--action=inspect", "--source=me/never_downloaded_buffer"],
         1,
-        ["me/never_downloaded_buffer", "offline", "local export folder"],
+        ["--source=me/never_downloaded_buffer", "offline", "local export folder"],
     ),
 }
 
@@ -398,6 +398,12 @@ TRAIN_CASES = {
         2,
         ["--continual.buffer.source", "no_such_export"],
     ),
+    # Runtime: the hub is offline (HF_HUB_OFFLINE=1 in the tests) and the repo is not on this machine.
+    "source_offline_repo": (
+        lambda W, D: _train(W, D, "--continual.buffer.source=no/such_buffer"),
+        1,
+        ["--continual.buffer.source=no/such_buffer", "is not on this machine", "offline"],
+    ),
     "source_not_an_export": (
         lambda W, D: _train(W, D, f"--continual.buffer.source={W / 'existing'}"),
         2,
@@ -471,7 +477,7 @@ def test_buffer_cli_refuses(name, workdir, run_dir, capsys):
 def test_debug_shows_the_traceback(workdir, run_dir, capsys, monkeypatch):
     assert buffer_cli.main(["--action=exprt", "--debug"]) == EXIT_USAGE
     err = capsys.readouterr().err
-    assert "Traceback" in err and "CLIError" in err and "lerobot-anchors-buffer: error: --action" in err
+    assert "Traceback" in err and "UsageError" in err and "lerobot-anchors-buffer: error: --action" in err
     monkeypatch.setenv("LEROBOT_ANCHORS_DEBUG", "1")
     assert generate_cli.main(_generate(workdir, "--suite=nope")) == EXIT_USAGE
     assert "Traceback" in capsys.readouterr().err

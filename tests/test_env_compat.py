@@ -1,4 +1,4 @@
-"""Compatibility of the simulated suites: the third-party shims (``compat.py``, envs section), LeRobot's two
+"""Compatibility of the simulated suites: the simulator fixes (``envs/sim_fixes.py``), LeRobot's two
 env routes (0.6.1 ``create_envs``, 0.7 ``sim_settings`` + ``envhub``), the optional extras, and the language
 embedding through sentence-transformers. Runs against whichever LeRobot and MuJoCo are installed.
 
@@ -18,7 +18,7 @@ import pytest
 from support import draccus_help_cached, run_main, run_python
 
 from lerobot_anchors import compat
-from lerobot_anchors.envs import conditioning
+from lerobot_anchors.envs import conditioning, sim_fixes
 from lerobot_anchors.envs.common import make_suite
 from lerobot_anchors.envs.extras import MissingExtraError, install_command
 from lerobot_anchors.envs.fetch_goals import FetchGoalsEnv, FetchGoalsSuite
@@ -86,7 +86,7 @@ REFERENCE_B64 = {
 
 
 # ----------------------------------------------------------------------------------------------------
-# third-party shims
+# simulator fixes (envs/sim_fixes.py)
 
 
 def test_joint_helper_shim_is_used_exactly_where_the_stock_helpers_fail():
@@ -99,8 +99,8 @@ def test_joint_helper_shim_is_used_exactly_where_the_stock_helpers_fail():
         stock_works = True
     except AssertionError:
         stock_works = False
-    assert compat.gymnasium_robotics_joint_helpers_broken() is not stock_works
-    assert (compat.fetch_mujoco_utils() is mujoco_utils) is stock_works
+    assert sim_fixes.gymnasium_robotics_joint_helpers_broken() is not stock_works
+    assert (sim_fixes.fetch_mujoco_utils() is mujoco_utils) is stock_works
 
 
 def test_patched_joint_helpers_read_and_write_each_joints_own_slice():
@@ -110,7 +110,7 @@ def test_patched_joint_helpers_read_and_write_each_joints_own_slice():
     data = mujoco.MjData(model)
     data.qpos[:] = np.arange(model.nq) + 0.5
     data.qvel[:] = -np.arange(model.nv) - 0.25
-    utils = compat._patched_mujoco_utils()
+    utils = sim_fixes._patched_mujoco_utils()
     free = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "object0:joint")
     qa, va = model.jnt_qposadr[free], model.jnt_dofadr[free]
     np.testing.assert_array_equal(utils.get_joint_qpos(model, data, "object0:joint"), data.qpos[qa : qa + 7])
@@ -122,7 +122,7 @@ def test_patched_joint_helpers_read_and_write_each_joints_own_slice():
     assert pos.shape == vel.shape == (2,) and pos[0] == 7.0
     with pytest.raises(KeyError, match="nope"):
         utils.get_joint_qpos(model, data, "nope")
-    if not compat.gymnasium_robotics_joint_helpers_broken():  # stock works here: same values
+    if not sim_fixes.gymnasium_robotics_joint_helpers_broken():  # stock works here: same values
         from gymnasium_robotics.utils import mujoco_utils
 
         for name in ("robot0:slide", "robot0:hinge", "object0:joint"):
@@ -136,10 +136,10 @@ def test_metaworld_weld_fix_is_gated_on_the_eq_data_size_and_keeps_metaworlds_we
 
     from lerobot_anchors.envs.metaworld_sim import _make_metaworld_env
 
-    needed = compat.metaworld_weld_fix_needed()
+    needed = sim_fixes.metaworld_weld_fix_needed()
     assert needed is (int(mujoco.mjNEQDATA) != 11)
-    patched = compat.patch_metaworld_mocap_welds()
-    assert patched is needed and compat.patch_metaworld_mocap_welds() is patched  # idempotent
+    patched = sim_fixes.patch_metaworld_mocap_welds()
+    assert patched is needed and sim_fixes.patch_metaworld_mocap_welds() is patched  # idempotent
     env = _make_metaworld_env("drawer-open-v3")  # raises "could not broadcast" where the fix is missing
     try:
         env.reset()
@@ -147,7 +147,7 @@ def test_metaworld_weld_fix_is_gated_on_the_eq_data_size_and_keeps_metaworlds_we
         assert welds
         for i in welds:
             row = env.model.eq_data[i]
-            np.testing.assert_array_equal(row[:11], compat._METAWORLD_WELD)
+            np.testing.assert_array_equal(row[:11], sim_fixes._METAWORLD_WELD)
             assert not row[11:].any()
     finally:
         env.close()

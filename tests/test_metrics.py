@@ -174,7 +174,8 @@ def test_mean_sem() -> None:
     assert mean == pytest.approx(2.5)
     assert sem == pytest.approx(math.sqrt(5 / 3) / 2)
     assert mean_sem([1.0, NAN, 3.0, None]) == pytest.approx((2.0, 1.0))  # std([1, 3]) / sqrt(2) = 1
-    assert mean_sem([0.7]) == (0.7, 0.0)
+    single = mean_sem([0.7])
+    assert single[0] == 0.7 and math.isnan(single[1])  # one value: no spread estimate
     m, s = mean_sem([NAN])
     assert math.isnan(m) and math.isnan(s)
 
@@ -186,7 +187,7 @@ def test_summarize_runs() -> None:
     assert out["nbt"]["mean"] == pytest.approx(0.2)
     assert out["nbt"]["sem"] == pytest.approx(0.1 / math.sqrt(3))
     assert out["nbt"]["n"] == 3
-    assert out["auc"] == {"mean": 0.5, "sem": 0.0, "n": 1}
+    assert out["auc"]["mean"] == 0.5 and out["auc"]["n"] == 1 and math.isnan(out["auc"]["sem"])
 
 
 def test_all_metrics_is_json_safe_and_consistent() -> None:

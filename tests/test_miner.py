@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.distance import cdist
 
-from lerobot_anchors.anchors import EMPTY_DISAGREEMENT_FALLBACK, MiningResult, mine_anchors
+from lerobot_anchors.anchors import EMPTY_DISAGREEMENT_FALLBACK, MiningResult, mine_anchors, miner
 from lerobot_anchors.samplers import Budget, PastData, build_manifest
 
 DIM = 8
@@ -223,3 +223,101 @@ def test_input_validation(kwargs: dict, match: str) -> None:
             args[key] = kwargs.pop(key)
     with pytest.raises(ValueError, match=match):
         mine_anchors(args["old"], args["new"], args["dis"], **kwargs)
+
+
+# ----------------------------------------------------------------------------------------------------
+# the three steps and the two array backends
+
+
+@pytest.mark.parametrize("device", [None, "cpu"])
+def test_mine_anchors_is_its_three_steps(device) -> None:
+    """``mine_anchors`` = step 1 (observation overlap), step 2 (action disagreement), step 3 (anchor
+    retrieval), bit for bit, on the numpy backend and on the torch one."""
+    d = planted_conflict(1)
+    kw = {"reference_size": 1000, "seed": 5, "batch_size": 256, "device": device}
+    res = mine_anchors(
+        d["old"], d["new"], d["disagreement"], heldout_disagreement=d["heldout"], n_anchors=80, **kw
+    )
+    old = d["old"]
+    xp = miner.select_backend(device, "auto", len(old), len(d["new"]), old.shape[1])
+    assert xp.name == ("numpy" if device is None else "torch")
+    center = old.mean(axis=0, dtype=np.float64).astype(np.float32)
+    new = xp.queries(d["new"], center)
+    options = miner.SearchOptions(seed=5)
+    step1 = miner.observation_overlap(
+        xp, old, center, new, res.quantiles, reference_size=1000, batch_size=256, options=options,
+        clock=miner.StageClock(),
+    )  # fmt: skip
+    selected, rule, _, fallback = miner.action_disagreement(
+        step1.indices, d["disagreement"], d["heldout"], top_share=0.1, skip=False
+    )
+    anchors, scores, rec = miner.anchor_retrieval(
+        xp, old, center, new.take(selected), min(10, len(selected)), 80, batch_size=256, options=options
+    )
+    assert step1.features.tobytes() == res.quantile_features.tobytes() and not step1.exact
+    assert np.array_equal(step1.indices, res.overlap_indices) and np.array_equal(
+        selected, res.disagreement_indices
+    )
+    assert (rule, fallback) == (res.disagreement_rule, res.fallback)
+    assert scores.tobytes() == res.scores.tobytes() and np.array_equal(anchors, res.anchor_indices)
+    assert rec.stage == "step3_knn" and rec.macs == res.index[-1]["macs"]
+
+
+def test_numpy_and_torch_backends_agree_on_each_kernel() -> None:
+    """The kernels are written once; the backends' primitives (np.quantile vs a topk tail, FAISS vs the
+    torch kNN) differ only by float32 round-off on the same seeded input."""
+    import torch
+
+    rng = np.random.default_rng(3)
+    old = rng.normal(size=(500, 6)) + 10.0
+    new = rng.normal(size=(70, 6)) + 10.0
+    center = old.mean(axis=0, dtype=np.float64).astype(np.float32)
+    ref = miner._prepare(old, center)
+    npx, tox = miner.NumpyBackend(), miner.TorchBackend("cpu")
+    dist = miner.l2_distances(npx, miner._prepare(new, center), ref, npx.sq_norms(ref))
+    np.testing.assert_allclose(dist, cdist(new, old), rtol=1e-4, atol=1e-4)
+    tdist = miner.l2_distances(
+        tox,
+        torch.from_numpy(miner._prepare(new, center)),
+        torch.from_numpy(ref),
+        tox.sq_norms(torch.from_numpy(ref)),
+    )
+    np.testing.assert_allclose(tdist.numpy(), dist, rtol=1e-5, atol=1e-5)
+    qs = (0.0, 0.01, 0.05, 0.5)
+    feats = {}
+    for xp in (npx, tox):
+        feats[xp.name] = miner.quantile_features(
+            xp, xp.queries(new, center), xp.array(ref), qs, batch_size=16, progress=False
+        )
+    np.testing.assert_allclose(feats["torch"], feats["numpy"], rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        feats["numpy"], np.quantile(cdist(new, old), qs, axis=1).T, rtol=1e-4, atol=1e-4
+    )
+    targets = {xp.name: xp.queries(new, center).take(np.arange(0, 70, 3)) for xp in (npx, tox)}
+    for k in (4, 5):
+        scores = {
+            xp.name: miner.median_knn_scores(
+                xp, old, center, targets[xp.name], k, batch_size=64, options=miner.SearchOptions(index="flat")
+            )[0]
+            for xp in (npx, tox)
+        }
+        expected = np.median(np.sort(cdist(old, new[::3]), axis=1)[:, :k], axis=1)
+        np.testing.assert_allclose(scores["numpy"], expected, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(scores["torch"], scores["numpy"], rtol=1e-5, atol=1e-5)
+
+
+def test_action_disagreement_rules_on_their_own() -> None:
+    overlap = np.array([1, 3, 4, 6], dtype=np.int64)
+    dis = np.array([9.0, 0.5, 9.0, 0.5, 0.2, 9.0, 0.5])
+    # top_share: ceil(0.5 * 4) = 2 highest; the three tied at 0.5 go to the lowest index.
+    sel, rule, th, fb = miner.action_disagreement(overlap, dis, None, top_share=0.5, skip=False)
+    assert sel.tolist() == [1, 3] and rule == "top_share" and th == {"top_share": 0.5, "threshold": 0.5}
+    assert fb is None and sel.dtype == np.int64
+    sel, rule, th, fb = miner.action_disagreement(
+        overlap, dis, np.array([0.1, 0.3]), top_share=0.1, skip=False
+    )
+    assert sel.tolist() == [1, 3, 6] and rule == "heldout" and th["threshold"] == pytest.approx(0.4)
+    sel, _, _, fb = miner.action_disagreement(overlap, dis, np.array([1.0, 1.0]), top_share=0.1, skip=False)
+    assert fb == EMPTY_DISAGREEMENT_FALLBACK and np.array_equal(sel, overlap)
+    sel, rule, th, fb = miner.action_disagreement(overlap, None, None, top_share=0.1, skip=True)
+    assert np.array_equal(sel, overlap) and rule == "skip" and th == {} and fb is None

@@ -9,11 +9,9 @@ import numpy as np
 import pytest
 
 from lerobot_anchors.eval.plots import (
-    plot_comparison,
     plot_delta_histogram,
     plot_latent_pca,
     plot_success_matrix,
-    plot_sweep,
     plot_task_curves,
 )
 
@@ -78,26 +76,6 @@ def test_delta_histogram(tmp_path: Path) -> None:
     _assert_png(plot_delta_histogram(np.array([0.1, -0.2, 0.0]), tmp_path / "h3.png"), tmp_path / "h3.png")
     with pytest.raises(ValueError, match="no finite"):
         plot_delta_histogram(np.array([[0.5]]), tmp_path / "h4.png")
-
-
-def test_comparison_and_sweep(tmp_path: Path) -> None:
-    results = {
-        "RandER": {"nbt": (0.18, 0.02), "auc": (0.6, 0.01), "fwt": (0.9, 0.01)},
-        "AnchorER": {"nbt": {"mean": 0.11, "sem": 0.01, "n": 3}, "auc": (0.7, 0.02), "fwt": (0.9, 0.0)},
-        "MIR": {"nbt": (0.14, 0.01)},  # missing metrics get no bar
-    }
-    _assert_png(plot_comparison(results, tmp_path / "cmp.png"), tmp_path / "cmp.png")
-    with pytest.raises(ValueError, match="in no method"):
-        plot_comparison(results, tmp_path / "cmp2.png", metrics=("bogus",))
-    x = [0.005, 0.01, 0.05, 0.2, 1.0]
-    series = {
-        "RandER": ([0.4, 0.3, 0.2, 0.1, 0.05], [0.05] * 5),
-        "AnchorER": ([0.2, 0.15, 0.1, 0.08, 0.05], [0.02] * 5),
-    }
-    out = plot_sweep(x, series, tmp_path / "sweep.png", "buffer size (fraction of past data)", "NBT")
-    _assert_png(out, tmp_path / "sweep.png")
-    with pytest.raises(ValueError, match="one value per x"):
-        plot_sweep(x, {"bad": ([0.1], [0.0])}, tmp_path / "s2.png", "x", "y")
 
 
 def test_loss_matrix_plot_is_written(tmp_path):

@@ -54,6 +54,19 @@ def test_per_run_sem_and_the_difference_to_per_task():
         per_task_sem("0.1")
 
 
+def test_one_sem_convention_for_metrics_and_stats():
+    """eval.metrics.mean_sem is the one SEM: stats' estimates equal it, NaN SEM for a single value."""
+    from lerobot_anchors.eval.metrics import mean_sem
+
+    for values in ([0.4], [0.1, 0.3, 0.5], [0.2, None, NAN, 0.9], [], [NAN]):
+        mean, sem = mean_sem(values)
+        est = per_run_sem(values)
+        assert (est.mean, est.sem) == pytest.approx((mean, sem), nan_ok=True)
+        pooled = per_task_sem([values])
+        assert (pooled.mean, pooled.sem) == pytest.approx((mean, sem), nan_ok=True)
+    assert math.isnan(mean_sem([0.4])[1]) and per_run_sem([0.4]).as_dict()["sem"] is None
+
+
 # ---------------------------------------------------------------------------------------------- paired
 def test_paired_difference_pairs_by_key_and_drops_unpaired():
     a = {(0, 0): 0.5, (1, 0): 0.4, (2, 0): 0.6, (3, 0): 0.9}

@@ -61,9 +61,9 @@ def stock_dataset(tmp_path_factory) -> tuple[Path, str]:
     """A few random-action episodes recorded in LeRobot's ``MetaworldEnv``, in its feature format."""
     from lerobot.datasets import LeRobotDataset
 
-    from lerobot_anchors import compat
+    from lerobot_anchors.envs.sim_fixes import patch_metaworld_mocap_welds
 
-    compat.patch_metaworld_mocap_welds()
+    patch_metaworld_mocap_welds()
     env = _stock_metaworld_env_cls()(task=STOCK_TASK, obs_type="pixels_agent_pos")
     obs, _ = env.reset(seed=0)
     h, w, c = obs["pixels"].shape

@@ -7,6 +7,7 @@ import pytest
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 
 from lerobot_anchors.data.tasks import (
+    GlobalFrames,
     MultiDatasetIndex,
     check_same_features,
     split_by_task,
@@ -173,7 +174,13 @@ def test_multi_dataset_index_round_trip(meta, tmp_path):
     assert split.episodes("close the drawer").tolist() == [1, 4, 7, 10, 12, 14]
     assert split.heldout_episodes("close the drawer").tolist() == [14]
     np.testing.assert_array_equal(split.heldout_frames("close the drawer"), np.arange(n + 7, n + 12))
-    assert split.episode_of_frame[n + 3] == 13 and split.episode_offsets.tolist() == [0, 12, 15]
+    # One episode offset per dataset, as GlobalFrames.episode_offsets (no trailing total).
+    assert split.episode_of_frame[n + 3] == 13 and split.episode_offsets.tolist() == [0, 12]
+    frames = GlobalFrames.from_metas([meta, second])
+    np.testing.assert_array_equal(split.episode_offsets, frames.episode_offsets)
+    np.testing.assert_array_equal(split.index.offsets, frames.frame_offsets)
+    assert frames.frame_offsets.tolist() == [0, n]
+    assert split.dataset_of_episode(np.arange(15)).tolist() == [0] * 12 + [1] * 3
     with pytest.raises(ValueError, match="'wipe the table' has 1 episode"):
         split_by_task([meta, second], ["wipe the table"], heldout_episodes=1)
     split = split_by_task([meta, second], ["wipe the table"], heldout_episodes=0)

@@ -54,7 +54,7 @@ from lerobot_anchors.errors import ContinualConfigError
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ContinualReplay", "load_policy"]
+__all__ = ["ContinualReplay", "continual_config", "load_policy", "option_names"]
 
 DatasetLike = Any  # a LeRobotDataset, or "repo_id" / "repo_id@root"
 
@@ -79,8 +79,204 @@ def _with_fields(defaults: Any, values: Mapping[str, Any] | None, what: str) -> 
     known = [f.name for f in dataclasses.fields(defaults)]
     unknown = sorted(set(values) - set(known))
     if unknown:
-        raise ContinualConfigError(f"{what} has no option(s) {unknown}; its options are {sorted(known) or 'none'}.")
+        raise ContinualConfigError(
+            f"{what} has no option(s) {unknown}; its options are {sorted(known) or 'none'}."
+        )
     return dataclasses.replace(defaults, **dict(values))
+
+
+# ── the options: ContinualConfig's own fields, by name ───────────────────────────────────────────
+#
+# ContinualReplay takes every ``--continual.<field>`` of :class:`~lerobot_anchors.config.ContinualConfig`
+# as a keyword of the same name (a group such as ``miner`` / ``buffer`` / ``anchor`` as a dict of its
+# fields or as its dataclass), with the config's defaults: a new field is an option here without a line in
+# this module. The three tables below are everything the API says about the config on its own.
+
+# Keywords that are not field names, kept because the API documented them first: keyword -> the field it
+# sets ("<sampler>": the option group of the chosen strategy, --continual.<sampler>.*).
+KEYWORD_FIELDS: dict[str, str] = {"budget": "buffer.budget", "unit": "buffer.unit", "options": "<sampler>"}
+
+# Where the API's default is not the CLI's: --continual.sampler defaults to none (sequential fine-tuning,
+# nothing to replay), while an object made to build replay buffers builds the paper's.
+API_DEFAULTS: dict[str, Any] = {"sampler": "anchor"}
+
+# Fields the API has no use for because your loop owns what they control: refused with what to do instead,
+# so nothing passed is silently ignored.
+LOOP_FIELDS: dict[str, str] = {
+    "steps_per_task": "your loop sets each task's length (dataloader(n, num_batches=...))",
+    "epochs_per_task": "your loop sets each task's length (dataloader(n, num_batches=...))",
+    "warmup_share": "your loop owns the optimizer and its learning-rate schedule",
+    "save_freq": "your loop saves checkpoints (save_checkpoint(path))",
+    "eval": "nothing is rolled out in a simulator here; heldout_losses() gives the held-out loss matrix",
+}
+
+# Fields that have an argument of their own: field -> the argument (``datasets`` holds --dataset.repo_id
+# and --continual.datasets at once).
+ARGUMENT_FIELDS: dict[str, str] = {"datasets": "datasets"}
+
+
+def _field_default(f: dataclasses.Field) -> Any:
+    """The dataclass field's default (a fresh one for a ``default_factory``)."""
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return f.default
+
+
+def option_names() -> list[str]:
+    """Every keyword option of :class:`ContinualReplay` that :func:`continual_config` takes: the
+    ``ContinualConfig`` fields and today's other names (:data:`KEYWORD_FIELDS`)."""
+    from lerobot_anchors.config import ContinualConfig
+
+    fields = [f.name for f in dataclasses.fields(ContinualConfig) if f.name not in ARGUMENT_FIELDS]
+    return sorted({*fields, *KEYWORD_FIELDS})
+
+
+def _group(name: str, default: Any, value: Any) -> Any:
+    """A nested config group from ``None`` (its defaults), its dataclass (copied: resolving defaults later
+    must not change the caller's) or a dict of its fields (unknown fields refused)."""
+    if value is None:
+        return default
+    if isinstance(value, type(default)):
+        return dataclasses.replace(value)
+    if isinstance(value, Mapping):
+        return _with_fields(default, value, name)
+    raise ContinualConfigError(
+        f"{name}= must be a dict of --continual.{name}.* fields or a {type(default).__name__}, got "
+        f"{type(value).__name__}."
+    )
+
+
+def continual_config(**options: Any) -> Any:
+    """The :class:`~lerobot_anchors.config.ContinualConfig` of :class:`ContinualReplay`'s keyword options.
+
+    Each option is the config field of that name (``--continual.<name>``) and every default is the
+    config's, except :data:`API_DEFAULTS`; :data:`KEYWORD_FIELDS` maps today's other names onto fields.
+    An unknown name, a field of :data:`LOOP_FIELDS`, or a name given twice (``budget=`` and
+    ``buffer={"budget": ...}``) is refused naming it. Evaluation in a simulator is off. Values are checked
+    by the config's own ``validate``, which :class:`ContinualReplay` runs once the tasks are known.
+    """
+    from lerobot_anchors.checks import check_choice
+    from lerobot_anchors.config import ContinualConfig, ContinualEvalConfig
+    from lerobot_anchors.samplers.registry import strategies
+
+    fields = {f.name: f for f in dataclasses.fields(ContinualConfig)}
+    valid = option_names()
+    unknown = sorted(set(options) - set(valid))
+    if unknown:
+        raise ContinualConfigError(
+            f"ContinualReplay has no option(s) {unknown}; its options are ContinualConfig's fields (as "
+            f"--continual.<name>) and {sorted(KEYWORD_FIELDS)}: {', '.join(valid)}."
+        )
+    for name in options:
+        if name in LOOP_FIELDS:
+            raise ContinualConfigError(
+                f"{name}= (--continual.{name}) is not a ContinualReplay option: {LOOP_FIELDS[name]}; drop it."
+            )
+    values: dict[str, Any] = {**API_DEFAULTS, **{k: v for k, v in options.items() if k in fields}}
+    for name, value in list(values.items()):
+        default = _field_default(fields[name])
+        if dataclasses.is_dataclass(default):
+            values[name] = _group(name, default, value)
+    if "tasks" in values:
+        tasks = values["tasks"]
+        if isinstance(tasks, str):
+            raise ContinualConfigError(
+                f"tasks={tasks!r} is one string; pass a list of task strings, in order."
+            )
+        values["tasks"] = list(tasks or [])
+    if "in_memory" in values:
+        values["in_memory"] = bool(values["in_memory"])
+
+    # today's names of nested fields (budget= -> buffer.budget), set on the group's defaults
+    nested: dict[str, dict[str, Any]] = {}
+    for key, target in KEYWORD_FIELDS.items():
+        if key in options and "." in target:
+            group, sub = target.split(".", 1)
+            nested.setdefault(group, {})[sub] = options[key]
+    for group, subs in nested.items():
+        if group in options:
+            given = sorted(k for k, t in KEYWORD_FIELDS.items() if k in options and t.startswith(f"{group}."))
+            raise ContinualConfigError(
+                f"{given} and {group}= both set {group}; pass its fields in one of them."
+            )
+        values[group] = _with_fields(_field_default(fields[group]), subs, group)
+    if options.get("options"):  # the strategy's option group, as draccus fills --continual.<sampler>.*
+        sampler, given = values["sampler"], options["options"]
+        check_choice("continual.sampler", sampler, strategies())
+        default = _field_default(fields[sampler]) if sampler in fields else None
+        if not dataclasses.is_dataclass(default):
+            raise ContinualConfigError(f"sampler {sampler!r} has no options; drop options={given!r}.")
+        if sampler in options:
+            raise ContinualConfigError(
+                f"options= and {sampler}= both set sampler {sampler!r}'s options; pass one."
+            )
+        values[sampler] = (
+            dataclasses.replace(given)
+            if isinstance(given, type(default))
+            else _with_fields(default, given, f"sampler {sampler!r}")
+        )
+    return ContinualConfig(**values, eval=ContinualEvalConfig(enable=False))
+
+
+def _field_help(cls: type, name: str) -> str:
+    """The help text ``lerobot-train --help`` shows for a field (draccus reads the comment above it)."""
+    owner = next((c for c in cls.__mro__ if name in c.__dict__.get("__annotations__", {})), None)
+    try:
+        from draccus.wrappers.docstring import get_attribute_docstring
+
+        doc = get_attribute_docstring(owner, name)
+        text = doc.comment_above or doc.comment_inline or doc.docstring_below or ""
+    except Exception:  # noqa: BLE001 - no source (a frozen install, a made-up class): the name alone
+        text = ""
+    return " ".join(text.split())
+
+
+def _options_doc() -> str:
+    """The "Options" section of :class:`ContinualReplay`'s docstring, from the config's fields at import."""
+    import textwrap
+
+    from lerobot_anchors.config import ContinualConfig
+
+    def item(head: str, text: str) -> str:
+        return textwrap.fill(f"{head}: {text}", width=104, initial_indent=" " * 8, subsequent_indent=" " * 12)
+
+    lines = [
+        "",
+        "    Options (keyword, the ``ContinualConfig`` field of the same name, ``--continual.<name>``; a group",
+        "    as a dict of its fields or as its dataclass; defaults are the config's):",
+        "",
+    ]
+    for f in dataclasses.fields(ContinualConfig):
+        name = f.name
+        if name in ARGUMENT_FIELDS:
+            lines.append(item(name, f"the ``{ARGUMENT_FIELDS[name]}`` argument."))
+            continue
+        if name in LOOP_FIELDS:
+            lines.append(item(name, f"refused: {LOOP_FIELDS[name]}."))
+            continue
+        default = API_DEFAULTS.get(name, _field_default(f))
+        if dataclasses.is_dataclass(default):
+            doc = (type(default).__doc__ or "").strip().split("\n\n")[0]
+            sub = ", ".join(f"{s.name}={getattr(default, s.name)!r}" for s in dataclasses.fields(default))
+            note = (
+                " (``source``, replaying an exported buffer, is lerobot-train's: refused.)"
+                if name == "buffer"
+                else ""
+            )
+            lines.append(
+                item(f"{name} (``--continual.{name}.*``)", f"{' '.join(doc.split())} Fields: {sub}.{note}")
+            )
+        else:
+            shown = f"{name}={default!r}" + (
+                " (the CLI's default is not the API's)" if name in API_DEFAULTS else ""
+            )
+            lines.append(item(shown, _field_help(ContinualConfig, name) or f"``--continual.{name}``."))
+    for key, target in KEYWORD_FIELDS.items():
+        what = "the chosen sampler's option group" if target == "<sampler>" else f"``{target}``"
+        lines.append(
+            item(key, f"sets {what} (``--continual.{target.replace('<sampler>', '<sampler>.*')}``).")
+        )
+    return "\n".join(lines) + "\n"
 
 
 def _policy_config_file(path: Path) -> Path:
@@ -94,7 +290,9 @@ def _policy_config_file(path: Path) -> Path:
     return config_file
 
 
-def load_policy(path: str | Path, dataset_meta: Any = None, *, device: str | None = None) -> tuple[Any, Any, Any]:
+def load_policy(
+    path: str | Path, dataset_meta: Any = None, *, device: str | None = None
+) -> tuple[Any, Any, Any]:
     """``(policy, preprocessor, postprocessor)`` from a ``pretrained_model`` folder, as ``lerobot-eval`` loads it.
 
     ``path`` is what ``lerobot-eval --policy.path=`` accepts, e.g. a continual run's
@@ -149,31 +347,9 @@ class ContinualReplay:
             strings. Several datasets are concatenated like ``--dataset.repo_id`` + ``--continual.datasets``.
             Only their metadata and location are used: the frames are read as the CLI reads them
             (:func:`lerobot_anchors.data.loading.build_training_data`).
-        tasks: task strings in training order (``--continual.tasks``); default every task of the data, in
-            order of first appearance (``lerobot-anchors-tasks`` lists them).
-        preprocessor: the policy's preprocessor; default: the one saved with ``policy`` (a path), else one
-            made from the datasets' statistics (what ``lerobot-train`` does for a new policy, ImageNet
-            camera statistics included when ``use_imagenet_stats``).
-        postprocessor: the policy's postprocessor (unnormalises actions), only kept for saving checkpoints
-            that ``lerobot-eval`` loads; same default as ``preprocessor``.
-        sampler: a registered strategy name (``--continual.sampler``): none, fixed, random, anchor, ...
-        budget, unit: the buffer size (``--continual.buffer.budget/unit``).
-        replay_share: share of each batch drawn from the buffer (``--continual.replay_share``).
-        seed: the run seed (``--seed``): with the task index it fixes every draw.
-        heldout_episodes: episodes per task kept out of training (``--continual.heldout_episodes``).
-        order_seed: a seeded permutation of ``tasks`` (``--continual.order_seed``).
-        miner: ``--continual.miner.*`` fields, as a dict or a :class:`~lerobot_anchors.config.MinerConfig`.
-        options: the strategy's own options (``--continual.<sampler>.*``), e.g. ``{"anchor_share": 0.2}``.
         output_dir: where per-task manifests and mining reports go (the CLI's ``<output_dir>/continual/``
             layout, the memory-mapped video cache too); default a temporary folder removed by :meth:`close`.
         resume: read back the manifests an earlier run left in ``output_dir`` instead of refusing them.
-        in_memory: serve windows from memory (``--continual.in_memory``, default): camera videos are
-            decoded once into a uint8 cache (:mod:`lerobot_anchors.data.video_cache`); ``False`` reads
-            every item through ``LeRobotDataset.__getitem__`` (use ``dataloader(num_workers=...)``).
-        in_memory_limit_gb: the in-memory budget (``--continual.in_memory_limit_gb``; 0: 80 % of the
-            available memory), checked before anything is decoded.
-        video_cache: ``"memory"`` or ``"memmap"`` (``--continual.video_cache``: one ``.npy`` file per
-            dataset and camera under ``output_dir/continual/video_cache``).
         num_workers: processes decoding the video cache, and the default DataLoader workers of the
             streamed path (``--num_workers``).
         image_transforms: a LeRobot ``ImageTransformsConfig`` (``--dataset.image_transforms.*``): applied
@@ -183,6 +359,13 @@ class ContinualReplay:
         video_backend: LeRobot's video decoder (``--dataset.video_backend``); default: the first dataset
             object's, else ``pyav``.
         progress: show progress bars while decoding, encoding and mining.
+        **continual: the ``--continual.*`` options, by the config's field names (listed below, with
+            :data:`KEYWORD_FIELDS`' older names ``budget``, ``unit`` and ``options``); e.g.
+            ``tasks=[...]`` (the training order; default every task of the data, in order of first
+            appearance, as ``lerobot-anchors-tasks`` lists them), ``sampler="anchor"``, ``budget=0.05``,
+            ``miner={"k": 3}``, ``options={"anchor_share": 0.2}`` (or ``anchor={...}``),
+            ``in_memory=False`` (every item read through ``LeRobotDataset.__getitem__``: use
+            ``dataloader(num_workers=...)``). Unknown names are refused, listing the valid ones.
     """
 
     def __init__(
@@ -190,31 +373,19 @@ class ContinualReplay:
         policy: Any,
         datasets: DatasetLike | Sequence[DatasetLike],
         *,
-        tasks: Sequence[str] | None = None,
         preprocessor: Any = None,
         postprocessor: Any = None,
-        sampler: str = "anchor",
-        budget: float = 0.05,
-        unit: str = "fraction",
-        replay_share: float = 0.5,
         seed: int = 0,
-        heldout_episodes: int = 1,
-        order_seed: int | None = None,
-        miner: Mapping[str, Any] | Any = None,
-        options: Mapping[str, Any] | None = None,
         output_dir: str | Path | None = None,
         resume: bool = False,
-        in_memory: bool = True,
-        in_memory_limit_gb: float = 0.0,
-        video_cache: str = "memory",
         num_workers: int = 0,
         image_transforms: Any = None,
         use_imagenet_stats: bool = True,
         video_backend: str | None = None,
         progress: bool = False,
+        **continual: Any,
     ) -> None:
-        from lerobot_anchors.checks import check_choice, check_int
-        from lerobot_anchors.config import BufferConfig, ContinualConfig, ContinualEvalConfig, MinerConfig
+        from lerobot_anchors.checks import check_int
         from lerobot_anchors.train.entry import check_policy_for_strategy
         from lerobot_anchors.train.preflight import check_flags_apply
 
@@ -222,7 +393,9 @@ class ContinualReplay:
         check_int("seed", seed, lo=0)
         check_int("num_workers", num_workers, lo=0)
         if not entries:
-            raise ValueError("datasets is empty: pass the LeRobotDataset(s) (or 'repo_id@root') of the tasks.")
+            raise ValueError(
+                "datasets is empty: pass the LeRobotDataset(s) (or 'repo_id@root') of the tasks."
+            )
         if image_transforms is not None:
             from lerobot.transforms import ImageTransformsConfig
 
@@ -231,33 +404,15 @@ class ContinualReplay:
                     f"image_transforms must be a lerobot ImageTransformsConfig (what --dataset.image_transforms.* "
                     f"fills, e.g. ImageTransformsConfig(enable=True)), got {type(image_transforms).__name__}."
                 )
+        # The continual config, validated by the CLI's own rules (before any frame or weight is read).
+        cc = continual_config(**continual)
+        if cc.buffer.source is not None:
+            raise ContinualConfigError(
+                f"buffer.source={cc.buffer.source!r} (--continual.buffer.source): replaying an exported buffer "
+                "is lerobot-train's; ContinualReplay builds each boundary's buffer itself (build_buffer). Drop it."
+            )
         self._tmp = None if output_dir is not None else tempfile.TemporaryDirectory(prefix="lerobot-anchors-")
         out = Path(output_dir) if output_dir is not None else Path(self._tmp.name)
-
-        # The continual config, validated by the CLI's own rules (before any frame or weight is read).
-        cc = ContinualConfig(
-            sampler=sampler,
-            tasks=list(tasks or []),
-            order_seed=order_seed,
-            buffer=BufferConfig(budget=budget, unit=unit),
-            replay_share=replay_share,
-            heldout_episodes=heldout_episodes,
-            # a copy of a MinerConfig: resolving its defaults below must not change the caller's
-            miner=dataclasses.replace(miner) if isinstance(miner, MinerConfig) else _with_fields(MinerConfig(), miner, "miner"),
-            steps_per_task=1,
-            eval=ContinualEvalConfig(enable=False),  # your loop evaluates; nothing is rolled out here
-            in_memory=bool(in_memory),
-            in_memory_limit_gb=in_memory_limit_gb,
-            video_cache=video_cache,
-        )
-        if options:  # the strategy's options dataclass, as draccus fills --continual.<sampler>.*
-            from lerobot_anchors.samplers.registry import strategies
-
-            check_choice("continual.sampler", sampler, strategies())
-            defaults = getattr(cc, sampler, None)
-            if not dataclasses.is_dataclass(defaults):
-                raise ContinualConfigError(f"sampler {sampler!r} has no options; drop options={dict(options)}.")
-            setattr(cc, sampler, _with_fields(defaults, options, f"sampler {sampler!r}"))
 
         # Metadata first: a wrong task fails before any frame or weight is read.
         specs = [self._spec(e) for e in entries]
@@ -292,14 +447,16 @@ class ContinualReplay:
             if spec.dataset is not None:
                 self._check_dataset(spec.dataset, policy_cfg)
 
-        # The stock dataset flags the CLI's data block reads (``--dataset.*``, ``--num_workers``).
+        # The stock flags the trainer's functions read (``--seed``, ``--output_dir``, ``--dataset.*``,
+        # ``--num_workers``), as the CLI's resolved config holds them.
         first = next((s.dataset for s in specs if s.dataset is not None), None)
         run_cfg = SimpleNamespace(
             continual=cc,
             policy=policy_cfg,
             env=None,  # no simulator: forgetting is measured by held-out losses (heldout_losses)
             batch_size=cc.miner.batch_size,
-            seed=None,
+            seed=int(seed),
+            output_dir=out,
             num_workers=int(num_workers),
             tolerance_s=float(getattr(first, "tolerance_s", None) or 1e-4),
             dataset=SimpleNamespace(
@@ -310,21 +467,25 @@ class ContinualReplay:
                 episodes=None,
             ),
         )
-        ctx = self._context(run_cfg, specs, out, seed, progress)
-        ctx.policy = policy
-        from lerobot_anchors.data.loading import build_training_data
+        # The trainer's own two stages (train.context): the RunContext with every boundary's budget
+        # checked (preflight), then the data as the CLI reads it; here in one process, with your policy.
+        import torch
 
-        td = build_training_data(run_cfg, ctx.sources, ctx.frames, out_dir=out, progress=progress)
-        ctx.lerobot_datasets, ctx.data = td.lerobot_datasets, td.data
-        ctx.image_transforms, ctx.camera_keys, ctx.data_setup_s = td.image_transforms, td.camera_keys, td.setup_s
+        from lerobot_anchors.train.context import check_mining_memory, load_data, new_context
+        from lerobot_anchors.train.sources import resolve_tasks
+
+        sources, frames = self._sources(specs)
+        order, where = resolve_tasks(run_cfg, sources)
+        device = torch.device(str(getattr(policy_cfg, "device", None) or "cpu"))
+        ctx = new_context(run_cfg, sources, frames, order, where, _OneProcess(device), show_progress=progress)
+        ctx.policy = policy
+        stats = load_data(ctx)
         if preprocessor is None:
             from lerobot.policies import make_pre_post_processors
 
-            preprocessor, made_post = make_pre_post_processors(policy_cfg=policy_cfg, dataset_stats=td.stats)
+            preprocessor, made_post = make_pre_post_processors(policy_cfg=policy_cfg, dataset_stats=stats)
             postprocessor = postprocessor if postprocessor is not None else made_post
         ctx.preprocessor, ctx.postprocessor = preprocessor, postprocessor
-        from lerobot_anchors.train.context import check_mining_memory
-
         check_mining_memory(ctx)  # --continual.miner.memory_limit_gb, every boundary, as the CLI checks
         self._ctx = ctx
         self.policy_path = policy_path
@@ -342,16 +503,48 @@ class ContinualReplay:
                 )
             root = getattr(entry, "root", None)
             return _DatasetSpec(
-                entry.repo_id, Path(root) if root else None, getattr(entry, "revision", None), entry.meta, entry
+                entry.repo_id,
+                Path(root) if root else None,
+                getattr(entry, "revision", None),
+                entry.meta,
+                entry,
             )
         from lerobot.datasets import LeRobotDatasetMetadata
 
-        repo_id, _, root = entry.partition("@")
+        from lerobot_anchors.train.sources import parse_repo_at_root
+
+        repo_id, root = parse_repo_at_root(entry, flag="datasets")
         try:
-            meta = LeRobotDatasetMetadata(repo_id, root=root or None)
+            meta = LeRobotDatasetMetadata(repo_id, root=root)
         except Exception as e:  # noqa: BLE001 - re-raised naming the entry
             raise ContinualConfigError(f"could not read dataset {entry!r}: {type(e).__name__}: {e}") from e
-        return _DatasetSpec(repo_id, Path(root) if root else None, None, meta, None)
+        return _DatasetSpec(repo_id, root, None, meta, None)
+
+    @staticmethod
+    def _sources(specs: list[_DatasetSpec]) -> tuple[list[Any], Any]:
+        """The trainer's :class:`~lerobot_anchors.train.sources.Source` list and global index space of the
+        dataset entries (what :func:`~lerobot_anchors.train.sources.load_sources` makes from the flags)."""
+        from lerobot_anchors.data.tasks import GlobalFrames, check_same_features
+        from lerobot_anchors.train.sources import Source
+
+        if len(specs) > 1:
+            try:
+                check_same_features({s.repo_id: s.meta for s in specs})
+            except ValueError as e:
+                raise ContinualConfigError(f"datasets: {e}") from None
+        frames = GlobalFrames.from_metas([s.meta for s in specs])
+        sources = [
+            Source(
+                s.repo_id,
+                s.root,
+                s.revision,
+                s.meta,
+                int(frames.frame_offsets[p]),
+                int(frames.episode_offsets[p]),
+            )
+            for p, s in enumerate(specs)
+        ]
+        return sources, frames
 
     @staticmethod
     def open_dataset(entry: str, policy_config: Any, **kwargs: Any) -> Any:
@@ -359,11 +552,13 @@ class ContinualReplay:
         from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
         from lerobot.datasets.factory import resolve_delta_timestamps
 
-        repo_id, _, root = entry.partition("@")
-        meta = LeRobotDatasetMetadata(repo_id, root=root or None)
+        from lerobot_anchors.train.sources import parse_repo_at_root
+
+        repo_id, root = parse_repo_at_root(entry, flag="open_dataset")
+        meta = LeRobotDatasetMetadata(repo_id, root=root)
         return LeRobotDataset(
             repo_id,
-            root=root or None,
+            root=root,
             delta_timestamps=resolve_delta_timestamps(policy_config, meta),
             video_backend=kwargs.pop("video_backend", "pyav"),
             **kwargs,
@@ -375,7 +570,9 @@ class ContinualReplay:
 
         name = getattr(ds, "repo_id", "?")
         if not hasattr(ds, "meta") or not hasattr(ds, "hf_dataset"):
-            raise TypeError(f"datasets entries must be LeRobotDataset objects or 'repo_id@root', got {type(ds).__name__}.")
+            raise TypeError(
+                f"datasets entries must be LeRobotDataset objects or 'repo_id@root', got {type(ds).__name__}."
+            )
         if getattr(ds, "episodes", None) is not None:
             raise ValueError(
                 f"dataset {name!r} was opened with episodes={ds.episodes}; pass the whole dataset: tasks and "
@@ -395,51 +592,13 @@ class ContinualReplay:
                 "LeRobotDataset(..., delta_timestamps=resolve_delta_timestamps(policy.config, meta))."
             )
 
-    @staticmethod
-    def _context(run_cfg: Any, specs: list[_DatasetSpec], out: Path, seed: int, progress: bool) -> Any:
-        """The CLI's :class:`~lerobot_anchors.train.context.RunContext`, minus the data and the policy:
-        sources, task order, task frames, and every boundary's budget checked (``preflight``)."""
-        import torch
-
-        from lerobot_anchors.data.tasks import GlobalFrames, check_same_features
-        from lerobot_anchors.train.context import RunContext
-        from lerobot_anchors.train.preflight import preflight
-        from lerobot_anchors.train.sources import Source, build_task_frames, resolve_tasks
-
-        cc, policy_cfg = run_cfg.continual, run_cfg.policy
-        if len(specs) > 1:
-            try:
-                check_same_features({s.repo_id: s.meta for s in specs})
-            except ValueError as e:
-                raise ContinualConfigError(f"datasets: {e}") from None
-        frames = GlobalFrames.from_metas([s.meta for s in specs])
-        sources = [
-            Source(
-                s.repo_id, s.root, s.revision, s.meta, int(frames.frame_offsets[p]), int(frames.episode_offsets[p])
-            )
-            for p, s in enumerate(specs)
-        ]
-        order, where = resolve_tasks(run_cfg, sources)
-        drop_last = getattr(policy_cfg, "drop_n_last_frames", 0) or 0
-        task_frames = build_task_frames(order, where, sources, cc.heldout_episodes, drop_last)
-        device = torch.device(str(getattr(policy_cfg, "device", None) or "cpu"))
-        ctx = RunContext(
-            cfg=run_cfg,
-            strategy=cc.strategy(),
-            order=order,
-            sources=sources,
-            global_frames=frames,
-            frames=task_frames,
-            steps_per_task=0,
-            seed=int(seed),
-            out=out,
-            accelerator=_OneProcess(device),
-            show_progress=progress,
-        )
-        preflight(ctx)  # every boundary's budget against its past, as the CLI checks before training
-        return ctx
-
     # ── what the run is made of ───────────────────────────────────────────────────────────────────
+
+    @property
+    def config(self) -> Any:
+        """The run's validated :class:`~lerobot_anchors.config.ContinualConfig` (``--continual.*``), the
+        miner's step-2 rule resolved from the policy type; read every option from here."""
+        return self._ctx.cc
 
     @property
     def seed(self) -> int:
@@ -490,7 +649,9 @@ class ContinualReplay:
             return self._ctx.order.index(task)
         n = int(task)
         if not 0 <= n < self._ctx.n_tasks:
-            raise IndexError(f"task index {n} is outside [0, {self._ctx.n_tasks}) (tasks: {self._ctx.order}).")
+            raise IndexError(
+                f"task index {n} is outside [0, {self._ctx.n_tasks}) (tasks: {self._ctx.order})."
+            )
         return n
 
     def frames(self, task: int | str) -> Any:
@@ -616,10 +777,14 @@ class ContinualReplay:
         generator = torch.Generator().manual_seed(self.seed * 1000 + n)  # the CLI prefetcher's seed
         data = ctx.data
         if hasattr(data, "get_batch"):  # in-memory windows (video cache included)
-            return make_batch_loader(data, sampler, pin_memory=pin_memory, collate_fn=collate, generator=generator)
+            return make_batch_loader(
+                data, sampler, pin_memory=pin_memory, collate_fn=collate, generator=generator
+            )
         workers = ctx.cfg.num_workers if num_workers is None else int(num_workers)
         if isinstance(sampler, _SelectingSampler) and workers:
-            raise ValueError("per-step replay selection reads batches in step with training: use num_workers=0.")
+            raise ValueError(
+                "per-step replay selection reads batches in step with training: use num_workers=0."
+            )
         return torch.utils.data.DataLoader(
             data,
             batch_sampler=sampler,
@@ -648,12 +813,16 @@ class ContinualReplay:
 
     # ── forgetting without a simulator ────────────────────────────────────────────────────────────
 
-    def heldout_losses(self, tasks: Sequence[int | str] | None = None, *, batch_size: int = 64) -> dict[str, float]:
+    def heldout_losses(
+        self, tasks: Sequence[int | str] | None = None, *, batch_size: int = 64
+    ) -> dict[str, float]:
         """The policy's behaviour-cloning loss on each task's held-out episodes (a column of the CLI's
         ``loss_matrix.json``; seeded, so repeated calls agree)."""
         from lerobot_anchors.train.results import heldout_losses
 
-        names = [self._ctx.order[self.task_index(t)] for t in (tasks if tasks is not None else self._ctx.order)]
+        names = [
+            self._ctx.order[self.task_index(t)] for t in (tasks if tasks is not None else self._ctx.order)
+        ]
         self._ctx.cfg.batch_size = int(batch_size)
         return heldout_losses(self._ctx, names)
 
@@ -701,3 +870,8 @@ class _SelectingSampler:
                 )
             )
             yield [*current.tolist(), *np.asarray(chosen, dtype=np.int64).tolist()]
+
+
+# The options, listed in the class docstring from the config's own fields and help text (what
+# ``lerobot-train --help`` shows), so a new --continual.* field is documented here without an edit.
+ContinualReplay.__doc__ = (ContinualReplay.__doc__ or "") + _options_doc()

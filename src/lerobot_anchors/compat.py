@@ -1,4 +1,4 @@
-"""The one place where LeRobot (and other third-party) version differences are handled.
+"""The one place where LeRobot version differences are handled.
 
 Every function here adapts by *feature detection* (does the function take this argument, does this module
 exist), not by comparing version strings, so a patch release that back-ports a change needs no edit. Each
@@ -10,13 +10,16 @@ calls these functions, which exist with the same names and keyword signatures on
 (0.6.1 and 0.7.x). ``tests/test_compat.py`` runs against whichever LeRobot is installed; ``.ci/run`` runs
 it once per supported version.
 
-Sections: accelerator, checkpoints (save / resume / step), metrics and experiment tracking. The envs
-helper's simulator shims (MuJoCo, MetaWorld, ``make_env``) live at the end of the file.
+Sections: accelerator, checkpoints (save / resume / step), metrics and experiment tracking, and the two
+env differences (where ``metaworld_config.json`` lives, how ``make_env`` builds a plugin env) at the end.
+Fixes for the simulators themselves (MuJoCo, gymnasium-robotics, MetaWorld) are not LeRobot differences:
+they are in ``lerobot_anchors.envs.sim_fixes``, beside the envs that use them.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import json
 import logging
@@ -85,7 +88,9 @@ def _mixed_precision_061(policy_cfg) -> str | None:
     import torch
 
     if hasattr(policy_cfg, "dtype"):
-        return {"bfloat16": "bf16", "float16": "fp16", "float32": "no"}.get(getattr(policy_cfg, "dtype", None))
+        return {"bfloat16": "bf16", "float16": "fp16", "float32": "no"}.get(
+            getattr(policy_cfg, "dtype", None)
+        )
     if getattr(policy_cfg, "use_amp", False):
         autocast = torch.get_autocast_dtype(torch.device(policy_cfg.device or "cpu").type)
         return {torch.bfloat16: "bf16", torch.float16: "fp16"}[autocast]
@@ -168,7 +173,9 @@ def checkpoint_step(checkpoint_dir: Path) -> int:
     return int(json.loads((state_dir / TRAINING_STEP).read_text())["step"])
 
 
-def load_training_state(checkpoint_dir: Path, optimizer, scheduler, *, accelerator=None) -> tuple[int, Any, Any]:
+def load_training_state(
+    checkpoint_dir: Path, optimizer, scheduler, *, accelerator=None
+) -> tuple[int, Any, Any]:
     """(step, optimizer, scheduler) restored from ``checkpoint_dir``, RNG state included.
 
     Call it *before* ``accelerator.prepare`` (as LeRobot 0.6.1's ``load_training_state`` was used).
@@ -234,7 +241,9 @@ def policy_model_card(policy, cfg, dataset_meta=None):
 # ----------------------------------------------------------------------------------------------------
 
 
-def metrics_tracker(batch_size: int, num_frames: int, num_episodes: int, metrics: dict, *, initial_step, accelerator):
+def metrics_tracker(
+    batch_size: int, num_frames: int, num_episodes: int, metrics: dict, *, initial_step, accelerator
+):
     """LeRobot's ``MetricsTracker`` for a run on ``accelerator``.
 
     LeRobot 0.6.1 takes ``accelerator=`` (and reduces across ranks through it); 0.7 removed that argument
@@ -307,7 +316,9 @@ def log_experiment_images(tracker, images: dict[str, Path], step: int, mode: str
     if tracker is None:
         return
     lib = _tracking_module(tracker)
-    payload = {f"{mode}/{name}": lib.Image(str(path)) for name, path in images.items() if Path(path).is_file()}
+    payload = {
+        f"{mode}/{name}": lib.Image(str(path)) for name, path in images.items() if Path(path).is_file()
+    }
     if payload:
         lib.log(payload, step=step)
 
@@ -325,153 +336,11 @@ def finish_experiment_logger(tracker) -> None:
         lib.finish()
 
 
-# --- third-party simulators (envs) ---
-# Owned by the envs helper (src/lerobot_anchors/envs/). Three kinds of shim, each gated on detecting the
-# change it absorbs, so it is a no-op wherever the stock code works (docs/suites.md: which MuJoCo versions
-# need which, measured with benchmarks/measure_mujoco_range.py):
-#
-# * gymnasium-robotics 1.4.x's joint helpers under MuJoCo >= 3.12 (``fetch_mujoco_utils``);
-# * MetaWorld 3.0.0's ``reset_mocap_welds`` under MuJoCo >= 3.17 (``patch_metaworld_mocap_welds``);
-# * where LeRobot keeps ``metaworld_config.json`` (0.6: ``envs/``, 0.7: ``sim/integrations/``) and how its
-#   ``make_env`` builds a plugin env (0.6: ``EnvConfig.create_envs``, 0.7: ``EnvConfig.sim_settings``).
-#
-# MuJoCo, gymnasium-robotics and MetaWorld are imported inside the functions: the trainer imports this module.
-
-import functools  # noqa: E402
-
-
-@functools.cache
-def gymnasium_robotics_joint_helpers_broken() -> bool:
-    """Whether gymnasium-robotics' ``mujoco_utils.get_joint_qpos`` fails on a plain slide joint here.
-
-    Its helpers test ``model.jnt_type[j] in (mjtJoint.mjJNT_HINGE, mjtJoint.mjJNT_SLIDE)``; from MuJoCo 3.12
-    on that membership test is False for the int32 the model stores, so every stock Fetch env dies at
-    construction with a bare ``AssertionError``. Detected by calling the stock helper on a one-joint model.
-    """
-    import mujoco
-    from gymnasium_robotics.utils import mujoco_utils
-
-    model = mujoco.MjModel.from_xml_string(
-        '<mujoco><worldbody><body><joint name="s" type="slide"/><geom size="0.1"/></body></worldbody></mujoco>'
-    )
-    try:
-        mujoco_utils.get_joint_qpos(model, mujoco.MjData(model), "s")
-    except AssertionError:
-        return True
-    return False
-
-
-def _patched_mujoco_utils() -> Any:
-    """gymnasium-robotics' ``mujoco_utils`` with the four joint helpers comparing plain ints.
-
-    A namespace, not a patch of gymnasium-robotics: only the envs that ask for it (``fetch_sim``) use it.
-    The replacements read and write the same qpos/qvel slices as the stock helpers on older MuJoCo.
-    """
-    from types import SimpleNamespace
-
-    import mujoco
-    import numpy as np
-    from gymnasium_robotics.utils import mujoco_utils
-
-    free, ball = int(mujoco.mjtJoint.mjJNT_FREE), int(mujoco.mjtJoint.mjJNT_BALL)
-    nq_of = {free: 7, ball: 4}
-    nv_of = {free: 6, ball: 3}
-    joint_obj = mujoco.mjtObj.mjOBJ_JOINT
-
-    def joint(model: Any, name: str) -> int:
-        joint_id = mujoco.mj_name2id(model, joint_obj, name)
-        if joint_id == -1:
-            raise KeyError(f"Joint {name!r} is not part of the model.")
-        return joint_id
-
-    def get_joint_qpos(model: Any, data: Any, name: str) -> Any:
-        j = joint(model, name)
-        a = model.jnt_qposadr[j]
-        return data.qpos[a : a + nq_of.get(int(model.jnt_type[j]), 1)].copy()
-
-    def get_joint_qvel(model: Any, data: Any, name: str) -> Any:
-        j = joint(model, name)
-        a = model.jnt_dofadr[j]
-        return data.qvel[a : a + nv_of.get(int(model.jnt_type[j]), 1)].copy()
-
-    def set_joint_qpos(model: Any, data: Any, name: str, value: Any) -> None:
-        j = joint(model, name)
-        a = model.jnt_qposadr[j]
-        n = nq_of.get(int(model.jnt_type[j]), 1)
-        data.qpos[a : a + n] = np.asarray(value, dtype=np.float64).reshape(n)
-
-    def robot_get_obs(model: Any, data: Any, joint_names: Any) -> tuple[Any, Any]:
-        names = [n for n in joint_names if n.startswith("robot")]
-        if data.qpos is None or not names:
-            return np.zeros(0), np.zeros(0)
-        return (
-            np.squeeze(np.array([get_joint_qpos(model, data, n) for n in names])),
-            np.squeeze(np.array([get_joint_qvel(model, data, n) for n in names])),
-        )
-
-    utils = SimpleNamespace(**{k: getattr(mujoco_utils, k) for k in dir(mujoco_utils) if not k.startswith("__")})
-    utils.get_joint_qpos = get_joint_qpos
-    utils.get_joint_qvel = get_joint_qvel
-    utils.set_joint_qpos = set_joint_qpos
-    utils.robot_get_obs = robot_get_obs
-    return utils
-
-
-@functools.cache
-def fetch_mujoco_utils() -> Any:
-    """The ``mujoco_utils`` the Fetch envs should use: stock where it works, the int-comparing copy otherwise.
-
-    Drop once gymnasium-robotics ships helpers that work under MuJoCo >= 3.12 and that is the minimum.
-    """
-    if gymnasium_robotics_joint_helpers_broken():
-        logger.debug("gymnasium-robotics joint helpers fail under this MuJoCo: using the int-comparing copies")
-        return _patched_mujoco_utils()
-    from gymnasium_robotics.utils import mujoco_utils
-
-    return mujoco_utils
-
-
-#: MetaWorld 3.0.0's ``reset_mocap_welds`` writes this literal 11-value weld into ``eq_data``.
-_METAWORLD_WELD = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 5.0)
-
-
-def metaworld_weld_fix_needed() -> bool:
-    """Whether MetaWorld's 11-value weld no longer fits a row of ``eq_data`` (``mjNEQDATA``; 12 from MuJoCo
-    3.17 on), which makes every MetaWorld env constructor raise ``could not broadcast (11,) into (12,)``."""
-    import mujoco
-
-    return int(mujoco.mjNEQDATA) != len(_METAWORLD_WELD)
-
-
-def patch_metaworld_mocap_welds() -> bool:
-    """Replace ``SawyerMocapBase.reset_mocap_welds`` where :func:`metaworld_weld_fix_needed`; True if patched.
-
-    The replacement writes the same 11 values and zeroes the rest of the row (the new trailing flag would
-    make ``mj_setConst`` recompute the relative pose), i.e. MetaWorld's own weld. Idempotent.
-    """
-    from metaworld.sawyer_xyz_env import SawyerMocapBase
-
-    if getattr(SawyerMocapBase.reset_mocap_welds, "_anchors_patched", False):
-        return True
-    if not metaworld_weld_fix_needed():
-        return False
-    import mujoco
-    import numpy as np
-
-    weld = np.array(_METAWORLD_WELD)
-
-    def reset_mocap_welds(self: Any) -> None:
-        if self.model.nmocap > 0 and self.model.eq_data is not None:
-            for i in range(self.model.eq_data.shape[0]):
-                if self.model.eq_type[i] == mujoco.mjtEq.mjEQ_WELD:
-                    self.model.eq_data[i] = 0.0
-                    self.model.eq_data[i][: weld.size] = weld
-        mujoco.mj_forward(self.model, self.data)
-
-    reset_mocap_welds._anchors_patched = True  # type: ignore[attr-defined]
-    SawyerMocapBase.reset_mocap_welds = reset_mocap_welds
-    logger.debug("patched MetaWorld reset_mocap_welds for mjNEQDATA=%d", mujoco.mjNEQDATA)
-    return True
+# ----------------------------------------------------------------------------------------------------
+# Envs: where LeRobot keeps its MetaWorld task list, and how its ``make_env`` builds a plugin env
+# ----------------------------------------------------------------------------------------------------
+# (The simulator fixes themselves, for MuJoCo / gymnasium-robotics / MetaWorld, are not LeRobot version
+# differences: they live beside the envs that need them, in ``lerobot_anchors.envs.sim_fixes``.)
 
 
 def lerobot_metaworld_config_path() -> Path:
@@ -484,7 +353,10 @@ def lerobot_metaworld_config_path() -> Path:
     if spec is None or spec.origin is None:
         raise ModuleNotFoundError("LeRobot is not installed", name="lerobot")
     root = Path(spec.origin).parent
-    candidates = [root / "envs" / "metaworld_config.json", root / "sim" / "integrations" / "metaworld_config.json"]
+    candidates = [
+        root / "envs" / "metaworld_config.json",
+        root / "sim" / "integrations" / "metaworld_config.json",
+    ]
     for path in candidates:
         if path.is_file():
             return path

@@ -22,6 +22,14 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+# The kNN search defaults live with the search (the miner knows nothing of this config); the flags take them.
+from lerobot_anchors.anchors.index import (
+    DEFAULT_INDEX,
+    DEFAULT_PROBE_SIZE,
+    DEFAULT_RECALL_RTOL,
+    DEFAULT_RECALL_TARGET,
+    INDEX_CHOICES,
+)
 from lerobot_anchors.checks import check_choice, check_int, check_share
 from lerobot_anchors.errors import ContinualConfigError
 from lerobot_anchors.samplers.budget import BUDGET_UNITS, Budget
@@ -128,13 +136,13 @@ class MinerConfig:
     independent_concentration: bool = False
     # Step-1 nearest-neighbour / step-3 kNN search: auto (exact below a work threshold, IVF above), flat
     # (always exact) or ivf. The choice, nprobe and the measured recall are in each mining report.
-    index: str = "auto"
+    index: str = DEFAULT_INDEX
     # IVF: the smallest power-of-two nprobe whose recall@k on a probe sample reaches this.
-    recall_target: float = 0.95
+    recall_target: float = DEFAULT_RECALL_TARGET
     # IVF recall counts a neighbour within (1 + recall_rtol) x the true k-th distance; 0 = strict.
-    recall_rtol: float = 0.01
+    recall_rtol: float = DEFAULT_RECALL_RTOL
     # Queries of the IVF recall check.
-    probe_size: int = 128
+    probe_size: int = DEFAULT_PROBE_SIZE
     # Memory the miner may use, latents included, in GB; mining refuses to start above it (with the
     # estimate and the fix). 0 = no check.
     memory_limit_gb: float = 0.0
@@ -162,7 +170,7 @@ class MinerConfig:
                 f"--continual.miner.disagreement_steps={steps!r} must be a whole number >= 0: the chunk steps "
                 "step 2 compares from the current frame's action (0 = the whole chunk)."
             )
-        check_choice("continual.miner.index", self.index, ("auto", "flat", "ivf"))
+        check_choice("continual.miner.index", self.index, INDEX_CHOICES)
         check_share("continual.miner.recall_target", self.recall_target)
         check_int("continual.miner.probe_size", self.probe_size)
         for name in ("recall_rtol", "memory_limit_gb"):

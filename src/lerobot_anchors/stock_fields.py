@@ -13,7 +13,7 @@ flag is accepted by the parser. This module says, for each field of the installe
     worker knobs while no workers are used, Hub metadata of a push that is not made);
 ``refused``
     not implemented for continual runs: set away from its default it stops the run *before any data is
-    read*, with a :class:`~lerobot_anchors.config.ContinualConfigError` (exit code 2) that names the
+    read*, with a :class:`~lerobot_anchors.errors.ContinualConfigError` (exit code 2) that names the
     continual equivalent.
 
 ``tests/test_stock_fields.py`` walks the installed LeRobot's dataclasses and fails on any field this table

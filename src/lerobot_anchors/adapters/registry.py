@@ -32,6 +32,8 @@ from functools import cache, lru_cache
 from importlib.metadata import EntryPoint, entry_points
 from typing import Any
 
+from lerobot_anchors.errors import RunError
+
 logger = logging.getLogger(__name__)
 
 ENTRY_POINT_GROUP = "lerobot_anchors.adapters"
@@ -130,7 +132,7 @@ BUILTIN: dict[str, AdapterSpec] = {
 }
 
 
-class AdapterLoadError(RuntimeError):
+class AdapterLoadError(RunError):
     """A third-party adapter entry point could not be loaded or is not a valid spec."""
 
 

@@ -10,7 +10,8 @@ index (IVF) instead:
   rows, so the index and therefore the anchors are reproducible;
 * the inverted lists hold only row ids into the caller's array: the indexed vectors are never copied
   whole (FAISS's ``IndexIVFFlat`` would copy the 2 GiB of a million 512-d latents, and its per-query list
-  scan runs ~40x below this machine's GEMM rate with one thread, measured in ``benchmarks/bench_miner.py``);
+  scan runs ~40x below the single-thread GEMM rate of the same hardware, measured by
+  ``benchmarks/bench_miner.py``);
 * each list is searched for all the queries that probe it with one GEMM (``torch``, so the same code runs
   on CUDA when the policy does);
 * ``nprobe`` is the smallest power of two whose recall on a seeded probe sample of the queries, checked
@@ -38,9 +39,13 @@ from tqdm.auto import tqdm
 
 logger = logging.getLogger(__name__)
 
+# ``--continual.miner.index`` and the IVF recall defaults: defined here, with the search, and taken by
+# ``MinerConfig`` (the miner must not import the training config).
 INDEX_CHOICES = ("auto", "flat", "ivf")
-# Exact search below this many multiply-adds (n_index * n_query * dim): ~2^34 = 1.7e10, about one second of
-# one core's GEMM at this machine's measured rate, where building an IVF stops paying for itself.
+DEFAULT_INDEX = "auto"
+# Exact search below this many multiply-adds (n_index * n_query * dim): 2^34 = 1.7e10, about a second of one
+# CPU core's float32 GEMM (the rate ``benchmarks/bench_miner.py`` measures). An exact search that cheap
+# costs no more than building an IVF (k-means, the recall probe), so the IVF stops paying for itself there.
 FLAT_MAX_WORK = 1 << 34
 # An IVF over fewer rows than this is never worth it (lists would hold a handful of vectors).
 MIN_IVF_ROWS = 1024
@@ -60,7 +65,8 @@ QUERY_CHUNK = 1 << 15
 _TRAIN_RNG = 0xB1
 _PROBE_RNG = 0xB2
 # Multiply-adds of every distance GEMM made through this module (and reported to it), so that benchmarks
-# can set the miner's wall time against the machine's GEMM rate. A plain counter: not thread-safe.
+# can set the miner's wall time against the GEMM rate of the hardware they run on. A plain counter: not
+# thread-safe.
 _GEMM_MACS = [0]
 
 
@@ -423,7 +429,7 @@ def search(
     k: int,
     *,
     stage: str,
-    index: str = "auto",
+    index: str = DEFAULT_INDEX,
     recall_target: float = DEFAULT_RECALL_TARGET,
     recall_rtol: float = DEFAULT_RECALL_RTOL,
     probe_size: int = DEFAULT_PROBE_SIZE,

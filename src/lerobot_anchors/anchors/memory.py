@@ -12,6 +12,7 @@ import logging
 import os
 
 from lerobot_anchors.anchors.index import BLOCK_ELEMENTS
+from lerobot_anchors.errors import UsageError
 
 logger = logging.getLogger(__name__)
 
@@ -19,8 +20,11 @@ MEMORY_LIMIT_FLAG = "--continual.miner.memory_limit_gb"
 GB = 1e9
 
 
-class MiningMemoryError(MemoryError):
-    """The latents of a task boundary (plus the miner's working memory) exceed the memory limit."""
+class MiningMemoryError(UsageError, MemoryError):
+    """The latents of a task boundary (plus the miner's working memory) exceed the memory limit.
+
+    A usage error (exit 2): the message names ``--continual.miner.memory_limit_gb`` and the flags that
+    shrink the latents; nothing was mined when it is raised."""
 
 
 def estimate_mining_bytes(
@@ -94,7 +98,7 @@ def check_memory_limit(
     if memory_limit_gb is None or memory_limit_gb == 0:
         return est
     if not memory_limit_gb > 0:
-        raise ValueError(f"{MEMORY_LIMIT_FLAG}={memory_limit_gb!r} must be > 0 (or 0 for no limit).")
+        raise UsageError(f"{MEMORY_LIMIT_FLAG}={memory_limit_gb!r} must be > 0 (or 0 for no limit).")
     limit = float(memory_limit_gb) * GB
     if est["total"] > limit:
         working = est["total"] - est["latents"]

@@ -4,15 +4,15 @@ Given the old policy's observation latents of every past-task frame (``old``) an
 (``new``), plus the old policy's action disagreement on the new frames, the miner returns a ranking of
 the old frames by how much they look like the new frames that conflict with them:
 
-1. **Observation overlap.** Each new frame is described by lower-tail statistics of its L2 distances to
-   *all* old latents (nearest, 1 %, 5 %, 10 % quantiles). 2-means on these 4-d features; the cluster with
-   the smaller mean feature is the overlap set (clustering rather than a threshold because tasks differ
-   in how much they overlap).
-2. **Action disagreement.** The overlap frames whose disagreement exceeds ``mu + 2 sigma`` of the
-   disagreement on held-out *old* frames (no quota: the set may be empty or everything), or, without a
-   held-out set, the top ``top_share`` of the overlap frames.
-3. **Retrieval.** Each old frame is scored by the median of its ``k`` nearest L2 distances to the
-   disagreement set; anchors are the old frames with the lowest scores.
+1. **Observation overlap** (:func:`observation_overlap`). Each new frame is described by lower-tail
+   statistics of its L2 distances to *all* old latents (nearest, 1 %, 5 %, 10 % quantiles). 2-means on
+   these 4-d features; the cluster with the smaller mean feature is the overlap set (clustering rather
+   than a threshold because tasks differ in how much they overlap).
+2. **Action disagreement** (:func:`action_disagreement`). The overlap frames whose disagreement exceeds
+   ``mu + 2 sigma`` of the disagreement on held-out *old* frames (no quota: the set may be empty or
+   everything), or, without a held-out set, the top ``top_share`` of the overlap frames.
+3. **Anchor retrieval** (:func:`anchor_retrieval`). Each old frame is scored by the median of its ``k``
+   nearest L2 distances to the disagreement set; anchors are the old frames with the lowest scores.
 
 The module knows nothing of training or LeRobot: latents and disagreements are plain arrays. It is built
 to run on millions of frames: distances are only ever materialised for one block of frames at a time, the
@@ -20,8 +20,13 @@ old latents are streamed block by block (never copied whole), the step-1 quantil
 seeded reference subsample of the old latents, and the step-1 nearest distance and the step-3 kNN go
 through the index :mod:`lerobot_anchors.anchors.index` picks by size: an exact search (FAISS flat, as
 always, for small problems) or, above ``FLAT_MAX_WORK`` multiply-adds, an IVF whose ``nprobe`` meets a
-recall target on a probe sample. Every search is recorded in :attr:`MiningResult.index`. With
-``device=...`` every kernel runs in torch on that device (CUDA when the policy is there). FAISS /
+recall target on a probe sample. Every search is recorded in :attr:`MiningResult.index`.
+
+:func:`mine_anchors` checks its inputs and runs the three steps on one array backend: numpy / FAISS on
+the CPU (:class:`NumpyBackend`, small problems, the results the miner has always given) or torch on a
+device (:class:`TorchBackend`: with ``device=...``, CUDA when the policy is there, and at the IVF's
+scale). The kernels (:func:`l2_distances`, :func:`quantile_features`, :func:`median_knn_scores`) are
+written once against the backend, which supplies only the primitives whose arithmetic differs. FAISS /
 scikit-learn / torch are imported lazily so that importing this module (for :class:`MiningResult`, e.g.
 when loading a checkpoint) stays cheap. Thread counts are the caller's business (``OMP_NUM_THREADS`` /
 ``faiss.omp_set_num_threads`` / ``torch.set_num_threads``): nothing here changes them.
@@ -32,8 +37,8 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -245,6 +250,86 @@ def _all_finite(arr: np.ndarray, chunk: int = 65536) -> bool:
     return all(np.isfinite(arr[i : i + chunk]).all() for i in range(0, arr.shape[0], chunk))
 
 
+def _check_data(
+    old_latents: Any,
+    new_latents: Any,
+    new_disagreement: Any,
+    heldout_disagreement: Any,
+    skip_disagreement: bool,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """(old, new, new disagreement, held-out disagreement) as checked arrays; None where not used."""
+    old_raw = _check_latents("old_latents", old_latents)
+    new_raw = _check_latents("new_latents", new_latents)
+    n_new, dim = new_raw.shape[0], old_raw.shape[1]
+    if new_raw.shape[1] != dim:
+        raise ValueError(
+            f"new_latents has latent dim {new_raw.shape[1]} but old_latents has {dim}; encode both with the "
+            "same policy and encoder."
+        )
+    if skip_disagreement:
+        disagreement = (
+            None if new_disagreement is None else _check_vector("new_disagreement", new_disagreement, n_new)
+        )
+        return old_raw, new_raw, disagreement, None
+    if new_disagreement is None:
+        raise ValueError(
+            "new_disagreement is None; pass the action disagreement of every new frame, or "
+            "skip_disagreement=True for the no-disagreement ablation."
+        )
+    disagreement = _check_vector("new_disagreement", new_disagreement, n_new)
+    heldout = (
+        None
+        if heldout_disagreement is None
+        else _check_vector("heldout_disagreement", heldout_disagreement, None)
+    )
+    return old_raw, new_raw, disagreement, heldout
+
+
+def _check_options(
+    n_old: int,
+    *,
+    n_anchors: int | None,
+    anchor_share: float | None,
+    top_share: float,
+    k: int,
+    quantiles: Sequence[float],
+    reference_size: int,
+    batch_size: int,
+    seed: int,
+    index: str,
+    recall_target: float,
+    recall_rtol: float,
+    probe_size: int,
+) -> tuple[float, ...]:
+    """Refuse bad options with the one that is wrong and its range; return the quantiles as floats."""
+    if n_anchors is not None and anchor_share is not None:
+        raise ValueError("pass n_anchors or anchor_share, not both.")
+    if n_anchors is not None and (int(n_anchors) != n_anchors or not 0 <= n_anchors <= n_old):
+        raise ValueError(f"n_anchors={n_anchors!r} must be a whole number in [0, {n_old}] (the old frames).")
+    if anchor_share is not None and not (math.isfinite(anchor_share) and 0 <= anchor_share <= 1):
+        raise ValueError(f"anchor_share={anchor_share!r} must be in [0, 1].")
+    if not (math.isfinite(top_share) and 0 < top_share <= 1):
+        raise ValueError(f"top_share={top_share!r} must be in (0, 1].")
+    if int(k) != k or k < 1:
+        raise ValueError(f"k={k!r} must be a whole number >= 1.")
+    qs = tuple(float(q) for q in quantiles)
+    if not qs or any(not (0.0 <= q <= 1.0) for q in qs):
+        raise ValueError(f"quantiles={quantiles!r} must be a non-empty list of values in [0, 1].")
+    if reference_size < 1 or batch_size < 1:
+        raise ValueError(f"reference_size={reference_size!r} and batch_size={batch_size!r} must be >= 1.")
+    if int(seed) != seed or seed < 0:
+        raise ValueError(f"seed={seed!r} must be a non-negative integer.")
+    if index not in INDEX_CHOICES:
+        raise ValueError(f"index={index!r} must be one of {INDEX_CHOICES}.")
+    if not (math.isfinite(recall_target) and 0 < recall_target <= 1):
+        raise ValueError(f"recall_target={recall_target!r} must be in (0, 1].")
+    if not (math.isfinite(recall_rtol) and recall_rtol >= 0):
+        raise ValueError(f"recall_rtol={recall_rtol!r} must be >= 0.")
+    if int(probe_size) != probe_size or probe_size < 1:
+        raise ValueError(f"probe_size={probe_size!r} must be a whole number >= 1.")
+    return qs
+
+
 def _prepare(x: np.ndarray, center: np.ndarray) -> np.ndarray:
     """A float32 C-contiguous copy of ``x`` (rows or a gathered subset), centred on the old mean.
 
@@ -259,7 +344,268 @@ def _prepare(x: np.ndarray, center: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------
-# step 1
+# array backends
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SearchOptions:
+    """How the kNN searches of steps 1 and 3 are made. The field names are the keywords of
+    :func:`lerobot_anchors.anchors.index.search`, so ``search(..., **options.kwargs())`` passes them all."""
+
+    index: str = "auto"
+    recall_target: float = DEFAULT_RECALL_TARGET
+    recall_rtol: float = DEFAULT_RECALL_RTOL
+    probe_size: int = DEFAULT_PROBE_SIZE
+    seed: int = 0
+    progress: bool = False
+
+    def kwargs(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class CentredRows:
+    """numpy twin of :class:`~lerobot_anchors.anchors.index.Vectors`: rows of an (N, D) array served as
+    centred float32 blocks, never copied whole. ``center=None``: ``data`` is already a centred float32
+    array, and blocks are views of it."""
+
+    def __init__(self, data: np.ndarray, center: np.ndarray | None) -> None:
+        self.data, self.center = data, center
+        self.n, self.dim = int(data.shape[0]), int(data.shape[1])
+
+    def rows(self, start: int, stop: int) -> np.ndarray:
+        block = self.data[start:stop]
+        return block if self.center is None else _prepare(block, self.center)
+
+    def take(self, ids: np.ndarray) -> np.ndarray:
+        if self.center is None:
+            return np.ascontiguousarray(self.data[ids])
+        return _prepare(self.data[ids], self.center)
+
+
+class NumpyBackend:
+    """numpy, FAISS and scikit-learn on the CPU: the miner's backend for every problem whose searches are
+    all exact when no ``device`` is named.
+
+    The miner's kernels (:func:`l2_distances`, :func:`quantile_features`, the step-3 scoring loop) are
+    written once against a backend; a backend only supplies the primitives that differ between numpy
+    and torch. They cannot be shared, because the results must stay what they always were (saved runs
+    were mined with them): ``np.quantile`` interpolates in float64 over a partition of the whole row,
+    the torch path in float32 over a ``topk`` tail; ``np.median`` averages the middle pair in float32,
+    the torch path in float64; FAISS and the torch kNN accumulate differently.
+    """
+
+    name = "numpy"
+    label = "cpu (numpy)"  # the device recorded for the step-1 quantiles
+    search_label = "cpu (faiss)"  # ... and for the FAISS searches
+
+    def source(self, data: np.ndarray, center: np.ndarray | None) -> CentredRows:
+        return CentredRows(data, center)
+
+    def queries(self, new_raw: np.ndarray, center: np.ndarray) -> CentredRows:
+        """The new latents as one centred float32 copy (they are the small side; FAISS takes them whole)."""
+        return CentredRows(_prepare(new_raw, center), None)
+
+    def array(self, x: np.ndarray) -> np.ndarray:
+        return x
+
+    def to_numpy(self, x: np.ndarray) -> np.ndarray:
+        return x
+
+    def sq_norms(self, x: np.ndarray) -> np.ndarray:
+        return np.einsum("ij,ij->i", x, x, dtype=np.float32)
+
+    def clamp_sqrt_(self, d: np.ndarray) -> np.ndarray:
+        np.maximum(d, 0.0, out=d)
+        return np.sqrt(d, out=d)
+
+    def row_quantiles(self, d: np.ndarray, quantiles: Sequence[float]) -> np.ndarray:
+        return np.quantile(d, np.asarray(quantiles, dtype=np.float64), axis=1).T
+
+    def nearest(
+        self, old_raw: np.ndarray, center: np.ndarray, queries: CentredRows, options: SearchOptions
+    ) -> tuple[np.ndarray, IndexRecord]:
+        """Exact L2 distance of each query to its nearest old latent, over *all* old latents.
+
+        The old latents are streamed through a FAISS ``IndexFlatL2`` one chunk (~16 MiB) at a time,
+        keeping a running minimum, so neither a full centred copy nor a full index of the past is built.
+        (This backend is only chosen where :func:`~lerobot_anchors.anchors.index.choose_kind` says flat.)
+        """
+        import faiss
+
+        t0, m0 = time.perf_counter(), gemm_macs()
+        n_old, dim = old_raw.shape
+        q = queries.data
+        old = self.source(old_raw, center)
+        rows = max(1, _CHUNK_ELEMENTS // dim)
+        best = np.full(q.shape[0], np.inf, dtype=np.float32)
+        index = faiss.IndexFlatL2(dim)
+        for start in tqdm(
+            range(0, n_old, rows), desc="miner step 1: exact nearest", disable=not options.progress
+        ):
+            index.reset()
+            index.add(old.rows(start, start + rows))
+            count_macs(index.ntotal * q.shape[0] * dim)
+            d2, _ = index.search(q, 1)
+            np.minimum(best, d2[:, 0], out=best)
+        np.maximum(best, 0.0, out=best)
+        rec = IndexRecord(
+            stage="step1_nearest", kind="flat", n_index=n_old, n_query=q.shape[0], dim=dim, k=1,
+            device=self.search_label, reason=choose_kind(n_old, q.shape[0], dim, options.index)[1],
+            seconds=time.perf_counter() - t0, macs=gemm_macs() - m0,
+        )  # fmt: skip
+        return np.sqrt(best), rec
+
+    def knn_search(
+        self,
+        targets: np.ndarray,
+        k: int,
+        kind: str,
+        old: CentredRows,
+        rec: IndexRecord,
+        options: SearchOptions,
+    ) -> Callable[[np.ndarray], np.ndarray]:
+        """Step 3's search: squared distances of a block of old frames to their ``k`` nearest targets
+        (a FAISS flat index over the targets; ``kind`` is always flat here)."""
+        import faiss
+
+        index = faiss.IndexFlatL2(targets.shape[1])
+        index.add(targets)
+
+        def search(block: np.ndarray) -> np.ndarray:
+            count_macs(block.shape[0] * targets.shape[0] * targets.shape[1])
+            return index.search(block, k)[0]
+
+        return search
+
+    def knn_rows(self, n_old: int, batch_size: int) -> int:
+        return batch_size
+
+    def median_sqrt(self, d2: np.ndarray, k: int) -> np.ndarray:
+        """Median of the square roots of each row of squared distances (``np.median``: float32)."""
+        np.maximum(d2, 0.0, out=d2)
+        return np.median(np.sqrt(d2), axis=1)
+
+
+class TorchBackend:
+    """torch on ``device`` (CUDA when the policy is there): every distance block, quantile and kNN.
+
+    Chosen when a ``device`` is named, and at the scale where the IVF takes over (its lower-tail selection
+    is also cheaper than ``np.quantile``'s). Latents reach the device block by block
+    (:class:`~lerobot_anchors.anchors.index.Vectors`), so at scale the only full-size arrays are the caller's.
+    """
+
+    name = "torch"
+
+    def __init__(self, device: Any) -> None:
+        import torch
+
+        self.device = torch.device("cpu" if device is None else device)
+        self.label = self.search_label = str(self.device)
+
+    def source(self, data: Any, center: np.ndarray | None) -> Vectors:
+        return Vectors(data, center, self.device)
+
+    def queries(self, new_raw: np.ndarray, center: np.ndarray) -> Vectors:
+        return Vectors(new_raw, center, self.device)
+
+    def array(self, x: np.ndarray) -> Any:
+        import torch
+
+        return torch.from_numpy(x).to(self.device)
+
+    def to_numpy(self, x: Any) -> np.ndarray:
+        return x.cpu().numpy()
+
+    def sq_norms(self, x: Any) -> Any:
+        return (x * x).sum(1)
+
+    def clamp_sqrt_(self, d: Any) -> Any:
+        return d.clamp_(min=0.0).sqrt_()
+
+    def row_quantiles(self, d: Any, quantiles: Sequence[float]) -> np.ndarray:
+        """``np.quantile``'s default ("linear") interpolation over only the lower tail the features need.
+
+        ``np.quantile`` partitions whole rows; the features need at most the ``max(quantiles)`` tail, which
+        ``torch.topk`` selects at about half the cost. The values agree with the numpy backend's up to
+        float32 round-off.
+        """
+        import torch
+
+        n_ref = d.shape[1]
+        pos = np.asarray(quantiles, dtype=np.float64) * (n_ref - 1)
+        lo, hi = np.floor(pos).astype(np.int64), np.ceil(pos).astype(np.int64)
+        frac = torch.as_tensor(pos - lo, dtype=torch.float32, device=d.device)
+        lo_t, hi_t = torch.as_tensor(lo, device=d.device), torch.as_tensor(hi, device=d.device)
+        kk = int(hi.max()) + 1
+        tail = (
+            torch.topk(d, kk, dim=1, largest=False, sorted=False)[0].sort(dim=1)[0]
+            if kk < n_ref
+            else d.sort(1)[0]
+        )
+        a, b = tail[:, lo_t], tail[:, hi_t]
+        return self.to_numpy(a + (b - a) * frac)
+
+    def nearest(
+        self, old_raw: np.ndarray, center: np.ndarray, queries: Vectors, options: SearchOptions
+    ) -> tuple[np.ndarray, IndexRecord]:
+        """Each query's L2 distance to its nearest old latent, through the index ``options.index`` picks."""
+        d2, _, rec = knn_search(
+            self.source(old_raw, center), queries, 1, stage="step1_nearest", **options.kwargs()
+        )
+        return self.to_numpy(d2[:, 0].sqrt()), rec
+
+    def knn_search(
+        self, targets: Any, k: int, kind: str, old: Vectors, rec: IndexRecord, options: SearchOptions
+    ) -> Callable[[Any], Any]:
+        """Step 3's search: exact blocks against the (small) target set, or an IVF over the targets whose
+        ``nprobe`` is tuned once on a seeded probe sample of old frames (recorded in ``rec``)."""
+        tgt = Vectors(targets, None, targets.device)
+        if kind != "ivf":
+            return lambda q: exact_knn(tgt, q, k)[0]
+        ivf = IVFIndex(
+            tgt,
+            default_nlist(tgt.n, old.n),
+            seed=options.seed,
+            progress=options.progress,
+            desc="miner step3_knn",
+        )
+        rng = np.random.default_rng([options.seed, _STEP3_PROBE_RNG])
+        probes = old.take(np.sort(rng.choice(old.n, size=min(old.n, options.probe_size), replace=False)))
+        nprobe = tune_nprobe(
+            ivf,
+            probes,
+            k,
+            options.recall_target,
+            rec,
+            recall_rtol=options.recall_rtol,
+            progress=options.progress,
+        )
+        return lambda q: ivf.search(q, k, nprobe)[0]
+
+    def knn_rows(self, n_old: int, batch_size: int) -> int:
+        return max(1, min(n_old, 1 << 14))
+
+    def median_sqrt(self, d2: Any, k: int) -> np.ndarray:
+        """Median of the square roots of each row of ascending squared distances, in float64."""
+        lo, hi = (k - 1) // 2, k // 2  # the median of k sorted values: mean of positions lo and hi
+        d = d2.sqrt().double()  # ascending per row
+        return self.to_numpy(0.5 * (d[:, lo] + d[:, hi]))
+
+
+Backend = NumpyBackend | TorchBackend
+
+
+def select_backend(device: Any, index: str, n_old: int, n_new: int, dim: int) -> Backend:
+    """torch when ``device`` is named or where the IVF takes over (``index="ivf"``, or ``"auto"`` above
+    ``FLAT_MAX_WORK``); numpy below it, so that small runs give exactly the results they always gave."""
+    if device is not None or index == "ivf" or (index == "auto" and n_old * n_new * dim > FLAT_MAX_WORK):
+        return TorchBackend(device)
+    return NumpyBackend()
+
+
+# --------------------------------------------------------------------------------------------------
+# kernels (written once, run on either backend)
 # --------------------------------------------------------------------------------------------------
 
 
@@ -267,115 +613,64 @@ def _block_rows(batch_size: int, n_cols: int) -> int:
     return max(1, min(batch_size, _MAX_BLOCK_ELEMENTS // max(1, n_cols)))
 
 
-def _sq_norms(x: np.ndarray) -> np.ndarray:
-    return np.einsum("ij,ij->i", x, x, dtype=np.float32)
+def l2_distances(xp: Backend, q: Any, x: Any, x_sq: Any) -> Any:
+    """(len(q), len(x)) L2 distances of two centred float32 blocks: ``sqrt(max(|q|^2 + |x|^2 - 2 q.x, 0))``
+    (one GEMM; ``x_sq`` is ``|x|^2``, computed once by the caller)."""
+    count_macs(q.shape[0] * x.shape[0] * x.shape[1])
+    d = q @ x.T
+    d *= -2.0
+    d += xp.sq_norms(q)[:, None]
+    d += x_sq[None, :]
+    return xp.clamp_sqrt_(d)
 
 
-def _quantile_features(
-    new: np.ndarray,
-    ref: np.ndarray,
-    quantiles: Sequence[float],
-    *,
-    batch_size: int,
-    progress: bool,
+def quantile_features(
+    xp: Backend, new: Any, ref: Any, quantiles: Sequence[float], *, batch_size: int, progress: bool
 ) -> np.ndarray:
-    """Quantiles of the L2 distances of every new frame to every reference latent, one block at a time."""
-    out = np.empty((new.shape[0], len(quantiles)), dtype=np.float32)
-    ref_sq = _sq_norms(ref)
+    """(N_new, len(quantiles)) float32: quantiles of each new frame's L2 distances to every reference
+    latent, one block of new frames at a time (at most ``_MAX_BLOCK_ELEMENTS`` distances in memory)."""
+    out = np.empty((new.n, len(quantiles)), dtype=np.float32)
+    ref_sq = xp.sq_norms(ref)
     rows = _block_rows(batch_size, ref.shape[0])
-    q = np.asarray(quantiles, dtype=np.float64)
-    for start in tqdm(
-        range(0, new.shape[0], rows), desc="miner step 1: distance quantiles", disable=not progress
-    ):
-        block = new[start : start + rows]
-        count_macs(block.shape[0] * ref.shape[0] * ref.shape[1])
-        d = block @ ref.T  # (b, N_ref) float32
-        d *= -2.0
-        d += _sq_norms(block)[:, None]
-        d += ref_sq[None, :]
-        np.maximum(d, 0.0, out=d)
-        np.sqrt(d, out=d)
-        out[start : start + rows] = np.quantile(d, q, axis=1).T
+    for start in tqdm(range(0, new.n, rows), desc="miner step 1: distance quantiles", disable=not progress):
+        d = l2_distances(xp, new.rows(start, start + rows), ref, ref_sq)
+        out[start : start + rows] = xp.row_quantiles(d, quantiles)
         del d
     return out
 
 
-def _quantile_features_torch(
-    new: Vectors, ref: Any, quantiles: Sequence[float], *, batch_size: int, progress: bool
-) -> np.ndarray:
-    """:func:`_quantile_features` in torch (any device): only the needed lower tail is selected.
+def median_knn_scores(
+    xp: Backend,
+    old_raw: np.ndarray,
+    center: np.ndarray,
+    targets: Any,
+    k: int,
+    *,
+    batch_size: int,
+    options: SearchOptions,
+) -> tuple[np.ndarray, IndexRecord]:
+    """Median of each old latent's ``k`` nearest L2 distances to ``targets`` (float64), and its record.
 
-    ``np.quantile`` partitions whole rows; the features need at most the ``max(quantiles)`` tail, which
-    ``torch.topk`` selects at about half the cost. Interpolation is numpy's default ("linear"), so the
-    values agree with :func:`_quantile_features` up to float32 round-off.
+    The old latents are the queries, streamed in blocks (never a centred copy of the whole past); the
+    disagreement set is the index: exact, or an IVF where :func:`choose_kind` picks one.
     """
-    import torch
-
-    from lerobot_anchors.anchors.index import sq_dists
-
-    n_ref = ref.shape[0]
-    pos = np.asarray(quantiles, dtype=np.float64) * (n_ref - 1)
-    lo, hi = np.floor(pos).astype(np.int64), np.ceil(pos).astype(np.int64)
-    frac = torch.as_tensor(pos - lo, dtype=torch.float32, device=new.device)
-    lo_t, hi_t = torch.as_tensor(lo, device=new.device), torch.as_tensor(hi, device=new.device)
-    kk = int(hi.max()) + 1
-    out = np.empty((new.n, len(quantiles)), dtype=np.float32)
-    ref_sq = (ref * ref).sum(1)
-    rows = _block_rows(batch_size, n_ref)
-    for start in tqdm(range(0, new.n, rows), desc="miner step 1: distance quantiles", disable=not progress):
-        d = sq_dists(new.rows(start, start + rows), ref, None, ref_sq).sqrt_()
-        tail = (
-            torch.topk(d, kk, dim=1, largest=False, sorted=False)[0].sort(dim=1)[0]
-            if kk < n_ref
-            else d.sort(1)[0]
-        )
-        a, b = tail[:, lo_t], tail[:, hi_t]
-        out[start : start + rows] = (a + (b - a) * frac).cpu().numpy()
-        del d, tail
-    return out
-
-
-def _exact_nearest(
-    old_raw: np.ndarray, center: np.ndarray, queries: np.ndarray, *, progress: bool
-) -> np.ndarray:
-    """Exact L2 distance of each query to its nearest old latent, over *all* old latents.
-
-    The old latents are streamed through a FAISS ``IndexFlatL2`` one chunk (~16 MiB) at a time, keeping
-    a running minimum, so neither a full centred copy nor a full index of the past is ever built.
-    """
-    import faiss
-
     n_old, dim = old_raw.shape
-    rows = max(1, _CHUNK_ELEMENTS // dim)
-    best = np.full(queries.shape[0], np.inf, dtype=np.float32)
-    index = faiss.IndexFlatL2(dim)
-    for start in tqdm(range(0, n_old, rows), desc="miner step 1: exact nearest", disable=not progress):
-        index.reset()
-        index.add(_prepare(old_raw[start : start + rows], center))
-        count_macs(index.ntotal * queries.shape[0] * dim)
-        d2, _ = index.search(queries, 1)
-        np.minimum(best, d2[:, 0], out=best)
-    np.maximum(best, 0.0, out=best)
-    return np.sqrt(best)
-
-
-def _median_knn_scores(
-    old_raw: np.ndarray, center: np.ndarray, targets: np.ndarray, k: int, *, batch_size: int, progress: bool
-) -> np.ndarray:
-    """Median of each old latent's ``k`` nearest L2 distances to ``targets`` (FAISS flat index)."""
-    import faiss
-
-    index = faiss.IndexFlatL2(targets.shape[1])
-    index.add(targets)
-    n_old = old_raw.shape[0]
+    kind, reason = choose_kind(targets.shape[0], n_old, dim, options.index)
+    t0, m0 = time.perf_counter(), gemm_macs()
+    rec = IndexRecord(
+        stage="step3_knn", kind=kind, n_index=int(targets.shape[0]), n_query=n_old, dim=dim, k=k,
+        device=xp.search_label, reason=reason,
+    )  # fmt: skip
+    old = xp.source(old_raw, center)
+    search = xp.knn_search(targets, k, kind, old, rec, options)
+    rows = xp.knn_rows(n_old, batch_size)
     scores = np.empty(n_old, dtype=np.float64)
-    for start in tqdm(range(0, n_old, batch_size), desc="miner step 3: anchor scores", disable=not progress):
-        block = _prepare(old_raw[start : start + batch_size], center)
-        count_macs(block.shape[0] * targets.shape[0] * targets.shape[1])
-        d2, _ = index.search(block, k)
-        np.maximum(d2, 0.0, out=d2)
-        scores[start : start + batch_size] = np.median(np.sqrt(d2), axis=1)
-    return scores
+    for start in tqdm(
+        range(0, n_old, rows), desc="miner step 3: anchor scores", disable=not options.progress
+    ):
+        scores[start : start + rows] = xp.median_sqrt(search(old.rows(start, start + rows)), k)
+    rec.seconds, rec.macs = time.perf_counter() - t0, gemm_macs() - m0
+    return scores, rec
 
 
 def _two_means_overlap(features: np.ndarray, seed: int) -> tuple[np.ndarray, dict[str, float], list[str]]:
@@ -403,6 +698,169 @@ def _two_means_overlap(features: np.ndarray, seed: int) -> tuple[np.ndarray, dic
         "other_mean_feature": means[1 - overlap_label],
     }
     return overlap, thresholds, notes
+
+
+# --------------------------------------------------------------------------------------------------
+# the three steps
+# --------------------------------------------------------------------------------------------------
+
+
+class StageClock:
+    """Seconds per miner stage (:attr:`MiningResult.timings`); each lap closes the stage run since the
+    last one."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def since_lap(self) -> float:
+        return time.perf_counter() - self._t
+
+    def lap(self, name: str) -> None:
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + now - self._t
+        self._t = now
+
+
+@dataclass
+class Overlap:
+    """Step 1's answer: the new frames that overlap the old data, and what decided it."""
+
+    indices: np.ndarray  # (|S_ID|,) int64 positions in the new latents, ascending
+    features: np.ndarray  # (N_new, len(quantiles)) float32
+    exact: bool  # False when the quantiles came from a reference subsample
+    thresholds: dict[str, float]  # the two clusters' mean features
+    notes: list[str]
+    records: list[dict[str, Any]]  # the step-1 searches (IndexRecord.to_dict)
+
+
+def observation_overlap(
+    xp: Backend,
+    old_raw: np.ndarray,
+    center: np.ndarray,
+    new: Any,
+    quantiles: tuple[float, ...],
+    *,
+    reference_size: int,
+    batch_size: int,
+    options: SearchOptions,
+    clock: StageClock,
+) -> Overlap:
+    """Step 1 (paper Appendix B.1): describe each new frame by lower-tail statistics of its L2 distances
+    to the old latents and 2-means them; the cluster with the smaller mean feature overlaps the old data.
+
+    Above ``reference_size`` old frames the quantiles come from a seeded reference subsample, and the
+    nearest distance (quantile 0, the one statistic a subsample gets badly wrong: it can only be larger)
+    is searched over every old latent instead.
+    """
+    n_old, dim = old_raw.shape
+    seed = options.seed
+    exact = n_old <= reference_size
+    if exact:
+        ref = _prepare(old_raw, center)  # at most reference_size rows
+    else:
+        rng = np.random.default_rng([seed, _REFERENCE_RNG])
+        ref = _prepare(old_raw[np.sort(rng.choice(n_old, size=int(reference_size), replace=False))], center)
+    features = quantile_features(
+        xp, new, xp.array(ref), quantiles, batch_size=batch_size, progress=options.progress
+    )
+    records = [
+        IndexRecord(
+            stage="step1_quantiles",
+            kind="flat",
+            n_index=int(ref.shape[0]),
+            n_query=new.n,
+            dim=dim,
+            k=0,
+            device=xp.label,
+            reason="all old frames" if exact else f"seeded reference subsample of {ref.shape[0]} old frames",
+            seconds=clock.since_lap(),
+            macs=int(new.n) * int(ref.shape[0]) * int(dim),
+        ).to_dict()
+    ]
+    del ref
+    clock.lap("step1_quantiles")
+    nearest_cols = [i for i, q in enumerate(quantiles) if q == 0.0]
+    if not exact and nearest_cols:
+        nn, rec = xp.nearest(old_raw, center, new, options)
+        records.append(rec.to_dict())
+        for c in nearest_cols:
+            features[:, c] = nn
+    clock.lap("step1_nearest")
+    overlap, thresholds, notes = _two_means_overlap(features, seed)
+    clock.lap("step1_kmeans")
+    return Overlap(overlap, features, exact, thresholds, notes, records)
+
+
+def action_disagreement(
+    overlap: np.ndarray,
+    disagreement: np.ndarray | None,
+    heldout: np.ndarray | None,
+    *,
+    top_share: float,
+    skip: bool,
+) -> tuple[np.ndarray, str, dict[str, float], str | None]:
+    """Step 2: (disagreement set, rule, its thresholds, fallback) from the overlap frames.
+
+    ``heldout``: the overlap frames whose disagreement exceeds ``mu + 2 sigma`` of the held-out old
+    frames' (no quota: the set may be empty or everything). Without it, the top ``top_share`` of the
+    overlap frames (rounded up; ties to the lower index). ``skip``: the no-disagreement ablation, the set
+    *is* the overlap set. An empty set falls back to the overlap set (the fallback names why).
+    """
+    thresholds: dict[str, float] = {}
+    if skip:
+        rule, selected = "skip", overlap
+    elif heldout is not None:
+        rule = "heldout"
+        mu = float(heldout.mean())
+        sigma = float(heldout.std())
+        threshold = mu + 2.0 * sigma
+        thresholds.update({"mu": mu, "sigma": sigma, "threshold": threshold})
+        selected = overlap[disagreement[overlap] > threshold]
+    else:
+        rule = "top_share"
+        n_top = math.ceil(top_share * len(overlap) - 1e-9)
+        # Highest disagreement first, ties broken by the lower index (stable sort on the negation).
+        order = np.argsort(-disagreement[overlap], kind="stable")[:n_top]
+        selected = np.sort(overlap[order])
+        # The overlap set is never empty, so n_top >= 1 and the effective cut-off is well defined.
+        thresholds.update({"top_share": float(top_share), "threshold": float(disagreement[selected].min())})
+    fallback: str | None = None
+    if len(selected) == 0:
+        fallback = EMPTY_DISAGREEMENT_FALLBACK
+        logger.warning(
+            "Memory Anchor miner: no overlap frame exceeds the disagreement threshold (%s); %s.",
+            thresholds.get("threshold"),
+            fallback,
+        )
+        selected = overlap
+    return np.asarray(selected, dtype=np.int64), rule, thresholds, fallback
+
+
+def anchor_retrieval(
+    xp: Backend,
+    old_raw: np.ndarray,
+    center: np.ndarray,
+    targets: Any,
+    k: int,
+    n_keep: int,
+    *,
+    batch_size: int,
+    options: SearchOptions,
+) -> tuple[np.ndarray, np.ndarray, IndexRecord]:
+    """Step 3: (anchor indices, scores, search record). Each old frame is scored by the median of its
+    ``k`` nearest L2 distances to ``targets`` (the centred disagreement set); the anchors are the
+    ``n_keep`` lowest scores, equal scores in a seeded random order (:func:`rank_scores`), not by position."""
+    scores, rec = median_knn_scores(xp, old_raw, center, targets, k, batch_size=batch_size, options=options)
+    return rank_scores(scores, options.seed)[:n_keep], scores, rec
+
+
+def _n_keep(n_old: int, n_anchors: int | None, anchor_share: float | None) -> int:
+    if n_anchors is not None:
+        return int(n_anchors)
+    if anchor_share is not None:
+        return math.ceil(anchor_share * n_old - 1e-9)
+    return n_old
 
 
 # --------------------------------------------------------------------------------------------------
@@ -485,281 +943,65 @@ def mine_anchors(
             k=k,
             latent_itemsize=max(4, np.asarray(old_latents[:1]).dtype.itemsize),
         )
-    old_raw = _check_latents("old_latents", old_latents)
-    new_raw = _check_latents("new_latents", new_latents)
+    old_raw, new_raw, disagreement, heldout = _check_data(
+        old_latents, new_latents, new_disagreement, heldout_disagreement, skip_disagreement
+    )
     n_old, dim = old_raw.shape
-    n_new = new_raw.shape[0]
-    if new_raw.shape[1] != dim:
-        raise ValueError(
-            f"new_latents has latent dim {new_raw.shape[1]} but old_latents has {dim}; encode both with the "
-            "same policy and encoder."
-        )
-    if skip_disagreement:
-        disagreement = (
-            None if new_disagreement is None else _check_vector("new_disagreement", new_disagreement, n_new)
-        )
-        heldout = None
-    else:
-        if new_disagreement is None:
-            raise ValueError(
-                "new_disagreement is None; pass the action disagreement of every new frame, or "
-                "skip_disagreement=True for the no-disagreement ablation."
-            )
-        disagreement = _check_vector("new_disagreement", new_disagreement, n_new)
-        heldout = (
-            None
-            if heldout_disagreement is None
-            else _check_vector("heldout_disagreement", heldout_disagreement, None)
-        )
-    if n_anchors is not None and anchor_share is not None:
-        raise ValueError("pass n_anchors or anchor_share, not both.")
-    if n_anchors is not None and (int(n_anchors) != n_anchors or not 0 <= n_anchors <= n_old):
-        raise ValueError(f"n_anchors={n_anchors!r} must be a whole number in [0, {n_old}] (the old frames).")
-    if anchor_share is not None and not (math.isfinite(anchor_share) and 0 <= anchor_share <= 1):
-        raise ValueError(f"anchor_share={anchor_share!r} must be in [0, 1].")
-    if not (math.isfinite(top_share) and 0 < top_share <= 1):
-        raise ValueError(f"top_share={top_share!r} must be in (0, 1].")
-    if int(k) != k or k < 1:
-        raise ValueError(f"k={k!r} must be a whole number >= 1.")
-    qs = tuple(float(q) for q in quantiles)
-    if not qs or any(not (0.0 <= q <= 1.0) for q in qs):
-        raise ValueError(f"quantiles={quantiles!r} must be a non-empty list of values in [0, 1].")
-    if reference_size < 1 or batch_size < 1:
-        raise ValueError(f"reference_size={reference_size!r} and batch_size={batch_size!r} must be >= 1.")
-    if int(seed) != seed or seed < 0:
-        raise ValueError(f"seed={seed!r} must be a non-negative integer.")
-    if index not in INDEX_CHOICES:
-        raise ValueError(f"index={index!r} must be one of {INDEX_CHOICES}.")
-    if not (math.isfinite(recall_target) and 0 < recall_target <= 1):
-        raise ValueError(f"recall_target={recall_target!r} must be in (0, 1].")
-    if not (math.isfinite(recall_rtol) and recall_rtol >= 0):
-        raise ValueError(f"recall_rtol={recall_rtol!r} must be >= 0.")
-    if int(probe_size) != probe_size or probe_size < 1:
-        raise ValueError(f"probe_size={probe_size!r} must be a whole number >= 1.")
+    qs = _check_options(
+        n_old,
+        n_anchors=n_anchors,
+        anchor_share=anchor_share,
+        top_share=top_share,
+        k=k,
+        quantiles=quantiles,
+        reference_size=reference_size,
+        batch_size=batch_size,
+        seed=seed,
+        index=index,
+        recall_target=recall_target,
+        recall_rtol=recall_rtol,
+        probe_size=probe_size,
+    )
     k, seed, batch_size = int(k), int(seed), int(batch_size)
+    options = SearchOptions(index, recall_target, recall_rtol, probe_size, seed, progress)
 
-    timings: dict[str, float] = {}
-    records: list[dict[str, Any]] = []
-    t_stage = time.perf_counter()
-
-    def lap(name: str) -> None:
-        nonlocal t_stage
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + now - t_stage
-        t_stage = now
-
-    # Torch runs every kernel when a device is named, and at the scale where the IVF takes over (its
-    # lower-tail selection is also cheaper than np.quantile's). Below it, the numpy / FAISS path is kept
-    # unchanged so that small runs give exactly the results they always gave.
-    use_torch = device is not None or (
-        index == "ivf" or (index == "auto" and n_old * n_new * dim > FLAT_MAX_WORK)
-    )
-    tdev = None
-    if use_torch:
-        import torch
-
-        tdev = torch.device("cpu" if device is None else device)
-
+    clock = StageClock()
+    xp = select_backend(device, index, n_old, new_raw.shape[0], dim)
     center = old_raw.mean(axis=0, dtype=np.float64).astype(np.float32)
-    # numpy path: one centred float32 copy of the new latents (as always). torch path: the new latents are
-    # centred block by block as well, so that at scale the only full-size arrays are the caller's.
-    new = _prepare(new_raw, center) if tdev is None else None
-    new_src = None if tdev is None else Vectors(new_raw, center, tdev)
-    lap("prepare")
+    new = xp.queries(new_raw, center)
+    clock.lap("prepare")
 
-    # ---- step 1: observation overlap -------------------------------------------------------------
-    exact = n_old <= reference_size
-    if exact:
-        ref = _prepare(old_raw, center)  # at most reference_size rows
-    else:
-        rng = np.random.default_rng([seed, _REFERENCE_RNG])
-        ref = _prepare(old_raw[np.sort(rng.choice(n_old, size=int(reference_size), replace=False))], center)
-    if tdev is None:
-        features = _quantile_features(new, ref, qs, batch_size=batch_size, progress=progress)
-    else:
-        features = _quantile_features_torch(
-            new_src, torch.from_numpy(ref).to(tdev), qs, batch_size=batch_size, progress=progress
-        )
-    records.append(
-        IndexRecord(
-            stage="step1_quantiles",
-            kind="flat",
-            n_index=int(ref.shape[0]),
-            n_query=n_new,
-            dim=dim,
-            k=0,
-            device=str(tdev or "cpu (numpy)"),
-            reason="all old frames" if exact else f"seeded reference subsample of {ref.shape[0]} old frames",
-            seconds=time.perf_counter() - t_stage,
-            macs=int(n_new) * int(ref.shape[0]) * int(dim),
-        ).to_dict()
+    overlap = observation_overlap(
+        xp, old_raw, center, new, qs, reference_size=reference_size, batch_size=batch_size, options=options,
+        clock=clock,
+    )  # fmt: skip
+    selected, rule, step2_thresholds, fallback = action_disagreement(
+        overlap.indices, disagreement, heldout, top_share=top_share, skip=skip_disagreement
     )
-    del ref
-    lap("step1_quantiles")
-    nearest_cols = [i for i, q in enumerate(qs) if q == 0.0]
-    if not exact and nearest_cols:
-        # The nearest distance is the one statistic a subsample gets badly wrong (it can only be
-        # larger), so it is searched over every old latent: exactly, or through an IVF at scale.
-        kind, _ = choose_kind(n_old, n_new, dim, index)
-        if kind == "flat" and tdev is None:
-            t0, m0 = time.perf_counter(), gemm_macs()
-            nn = _exact_nearest(old_raw, center, new, progress=progress)
-            rec = IndexRecord(
-                stage="step1_nearest", kind="flat", n_index=n_old, n_query=n_new, dim=dim, k=1,
-                device="cpu (faiss)", reason=choose_kind(n_old, n_new, dim, index)[1],
-                seconds=time.perf_counter() - t0, macs=gemm_macs() - m0,
-            )  # fmt: skip
-        else:
-            d2, _, rec = knn_search(
-                Vectors(old_raw, center, tdev),
-                new_src,
-                1,
-                stage="step1_nearest",
-                index=index,
-                recall_target=recall_target,
-                recall_rtol=recall_rtol,
-                probe_size=probe_size,
-                seed=seed,
-                progress=progress,
-            )
-            nn = d2[:, 0].sqrt().cpu().numpy()
-        records.append(rec.to_dict())
-        for c in nearest_cols:
-            features[:, c] = nn
-    lap("step1_nearest")
-    overlap, thresholds, notes = _two_means_overlap(features, seed)
-    lap("step1_kmeans")
-
-    # ---- step 2: action disagreement -------------------------------------------------------------
-    fallback: str | None = None
-    if skip_disagreement:
-        rule = "skip"
-        selected = overlap
-    elif heldout is not None:
-        rule = "heldout"
-        mu = float(heldout.mean())
-        sigma = float(heldout.std())
-        threshold = mu + 2.0 * sigma
-        thresholds.update({"mu": mu, "sigma": sigma, "threshold": threshold})
-        selected = overlap[disagreement[overlap] > threshold]
-    else:
-        rule = "top_share"
-        n_top = math.ceil(top_share * len(overlap) - 1e-9)
-        # Highest disagreement first, ties broken by the lower index (stable sort on the negation).
-        order = np.argsort(-disagreement[overlap], kind="stable")[:n_top]
-        selected = np.sort(overlap[order])
-        # The overlap set is never empty, so n_top >= 1 and the effective cut-off is well defined.
-        thresholds.update({"top_share": float(top_share), "threshold": float(disagreement[selected].min())})
-    if len(selected) == 0:
-        fallback = EMPTY_DISAGREEMENT_FALLBACK
-        logger.warning(
-            "Memory Anchor miner: no overlap frame exceeds the disagreement threshold (%s); %s.",
-            thresholds.get("threshold"),
-            fallback,
-        )
-        selected = overlap
-    lap("step2")
-
-    # ---- step 3: median-kNN retrieval ------------------------------------------------------------
+    clock.lap("step2")
     k_eff = min(k, len(selected))
-    kind, reason = choose_kind(len(selected), n_old, dim, index)
-    if kind == "flat" and tdev is None:
-        t0, m0 = time.perf_counter(), gemm_macs()
-        targets = np.ascontiguousarray(new[selected])
-        scores = _median_knn_scores(old_raw, center, targets, k_eff, batch_size=batch_size, progress=progress)
-        rec = IndexRecord(
-            stage="step3_knn", kind="flat", n_index=len(selected), n_query=n_old, dim=dim, k=k_eff,
-            device="cpu (faiss)", reason=reason, seconds=time.perf_counter() - t0, macs=gemm_macs() - m0,
-        )  # fmt: skip
-    else:
-        scores, rec = _median_knn_scores_torch(
-            old_raw,
-            center,
-            new_src.take(np.asarray(selected, dtype=np.int64)),
-            k_eff,
-            index=index,
-            recall_target=recall_target,
-            recall_rtol=recall_rtol,
-            probe_size=probe_size,
-            seed=seed,
-            progress=progress,
-        )
-    records.append(rec.to_dict())
-    ranking = rank_scores(scores, seed)  # equal scores in a seeded random order, not by position
-    if n_anchors is not None:
-        n_keep = int(n_anchors)
-    elif anchor_share is not None:
-        n_keep = math.ceil(anchor_share * n_old - 1e-9)
-    else:
-        n_keep = n_old
-    lap("step3")
+    anchors, scores, rec = anchor_retrieval(
+        xp, old_raw, center, new.take(selected), k_eff, _n_keep(n_old, n_anchors, anchor_share),
+        batch_size=batch_size, options=options,
+    )  # fmt: skip
+    clock.lap("step3")
 
     result = MiningResult(
-        anchor_indices=ranking[:n_keep],
+        anchor_indices=anchors,
         scores=scores,
-        overlap_indices=overlap,
-        disagreement_indices=np.asarray(selected, dtype=np.int64),
-        thresholds=thresholds,
-        quantile_features=features,
+        overlap_indices=overlap.indices,
+        disagreement_indices=selected,
+        thresholds={**overlap.thresholds, **step2_thresholds},
+        quantile_features=overlap.features,
         fallback=fallback,
         quantiles=qs,
         disagreement_rule=rule,
-        exact_quantiles=exact,
+        exact_quantiles=overlap.exact,
         k=k_eff,
         seed=seed,
-        notes=notes,
-        index=records,
-        timings=timings,
+        notes=overlap.notes,
+        index=[*overlap.records, rec.to_dict()],
+        timings=clock.timings,
     )
     logger.info("Memory Anchor miner: %s", result.summary())
     return result
-
-
-def _median_knn_scores_torch(
-    old_raw: np.ndarray,
-    center: np.ndarray,
-    targets: Any,
-    k: int,
-    *,
-    index: str,
-    recall_target: float,
-    recall_rtol: float,
-    probe_size: int,
-    seed: int,
-    progress: bool,
-) -> tuple[np.ndarray, IndexRecord]:
-    """Step 3 in torch: old latents (streamed in blocks) are the queries, the disagreement set the index.
-
-    Exact search streams query blocks against the (small) target set; the IVF path indexes the targets
-    and needs the queries centred on the device, which it takes one block of old frames at a time.
-    """
-
-    n_old, dim = old_raw.shape
-    n_t = targets.shape[0]
-    kind, reason = choose_kind(n_t, n_old, dim, index)
-    tgt = Vectors(targets, None, targets.device)
-    scores = np.empty(n_old, dtype=np.float64)
-    t0, m0 = time.perf_counter(), gemm_macs()
-    rec = IndexRecord(
-        stage="step3_knn", kind=kind, n_index=n_t, n_query=n_old, dim=dim, k=k, device=str(targets.device),
-        reason=reason,
-    )  # fmt: skip
-    old_src = Vectors(old_raw, center, targets.device)
-    # Queries are taken in blocks of old frames so that no centred copy of the past is made.
-    rows = max(1, min(n_old, 1 << 14))
-    ivf = None
-    nprobe = None
-    if kind == "ivf":
-        # Tune nprobe once on a seeded probe sample of old frames, then search every block with it.
-        ivf = IVFIndex(tgt, default_nlist(n_t, n_old), seed=seed, progress=progress, desc="miner step3_knn")
-        rng = np.random.default_rng([seed, _STEP3_PROBE_RNG])
-        probes = old_src.take(np.sort(rng.choice(n_old, size=min(n_old, probe_size), replace=False)))
-        nprobe = tune_nprobe(ivf, probes, k, recall_target, rec, recall_rtol=recall_rtol, progress=progress)
-    lo, hi = (k - 1) // 2, k // 2  # the median of k sorted values: mean of positions lo and hi
-    for start in tqdm(range(0, n_old, rows), desc="miner step 3: anchor scores", disable=not progress):
-        q = old_src.rows(start, start + rows)
-        d2 = exact_knn(tgt, q, k)[0] if ivf is None else ivf.search(q, k, nprobe)[0]
-        d = d2.sqrt().double()  # ascending per row
-        scores[start : start + rows] = (0.5 * (d[:, lo] + d[:, hi])).cpu().numpy()
-    rec.seconds, rec.macs = time.perf_counter() - t0, gemm_macs() - m0
-    return scores, rec

@@ -12,7 +12,7 @@
 source dataset(s) (``--dataset.repo_id/--dataset.root``, ``--datasets=[repo@root,...]``, or what the run's
 ``train_config.json`` names) and writes the buffer with :func:`lerobot_anchors.data.export.export_buffer`.
 Every flag, the manifest and the run's config files are checked before any dataset is opened; errors
-name the flag or file. Exit codes (:mod:`lerobot_anchors.cli.errors`): 0 done, 2 bad flags or input files
+name the flag or file. Exit codes (:mod:`lerobot_anchors.exits`): 0 done, 2 bad flags or input files
 (nothing done), 1 the export / push / download failed; ``--debug`` shows the traceback.
 """
 
@@ -25,23 +25,19 @@ from pathlib import Path
 from typing import Any
 
 from lerobot_anchors.cli.errors import (
-    CLIUsageError,
     check_output_dir,
     cli_main,
     configure_logging,
     dump,
     parse_config,
 )
+from lerobot_anchors.errors import RunError, UsageError
 
 logger = logging.getLogger("lerobot_anchors.cli.buffer")
 
 PROG = "lerobot-anchors-buffer"
 ACTIONS: tuple[str, ...] = ("export", "push", "inspect")
 MANIFEST_NAME = "buffer_manifest.json"
-
-
-class CLIError(CLIUsageError):
-    """A flag is missing or wrong; the message names it (exit 2)."""
 
 
 @dataclass
@@ -107,7 +103,7 @@ def find_task_dir(run_dir: Path, task: str) -> Path:
     tasks_dir = run_dir / "continual" / "tasks"
     dirs = sorted(p for p in tasks_dir.glob("*") if p.is_dir()) if tasks_dir.is_dir() else []
     if not dirs:
-        raise CLIError(
+        raise UsageError(
             f"--run_dir={run_dir} has no task folders under continual/tasks/; is it a continual run's "
             "output dir? Or pass --manifest=<path to buffer_manifest.json>."
         )
@@ -120,7 +116,7 @@ def find_task_dir(run_dir: Path, task: str) -> Path:
         slug = slugify(task)
         hits = [p for p in dirs if p.name == task or p.name.split("_", 1)[-1] == slug]
     if len(hits) != 1:
-        raise CLIError(
+        raise UsageError(
             f"--task={task!r} matches {len(hits)} task folders of {tasks_dir}; available: "
             f"{[p.name for p in dirs]}. Pass the task index (NN) or the task name."
         )
@@ -140,34 +136,34 @@ def _find_train_config(run_dir: Path) -> Path | None:
 
 
 def _parse_dataset_entry(entry: str, flag: str = "--datasets") -> tuple[str, str | None]:
-    repo_id, _, root = entry.partition("@")
-    if not repo_id:
-        raise CLIError(f"{flag} entry {entry!r} is empty; use 'repo_id' or 'repo_id@root'.")
+    from lerobot_anchors.train.sources import parse_repo_at_root
+
+    repo_id, root = parse_repo_at_root(entry, flag=flag)
     if repo_id.count("/") != 1 or not all(repo_id.split("/")):
-        raise CLIError(
+        raise UsageError(
             f"{flag} entry {entry!r}: the repo id must look like '<user>/<name>', e.g. local/fetch_goals."
         )
-    return repo_id, (root or None)
+    return repo_id, (str(root) if root else None)
 
 
 def _read_json_file(path: Path, flag: str) -> dict[str, Any]:
-    """A JSON file the CLI depends on, or a :class:`CLIError` naming the file and what to do."""
+    """A JSON file the CLI depends on, or a :class:`UsageError` naming the file and what to do."""
     try:
         data = json.loads(path.read_text())
     except OSError as exc:
-        raise CLIError(f"{flag}: cannot read {path}: {exc.strerror or exc}.") from exc
+        raise UsageError(f"{flag}: cannot read {path}: {exc.strerror or exc}.") from exc
     except ValueError as exc:
-        raise CLIError(
+        raise UsageError(
             f"{flag}: {path} is not valid JSON ({exc}); restore it or pass the value by flag."
         ) from exc
     if not isinstance(data, dict):
-        raise CLIError(f"{flag}: {path} holds a JSON {type(data).__name__}, not an object.")
+        raise UsageError(f"{flag}: {path} holds a JSON {type(data).__name__}, not an object.")
     return data
 
 
 def _check_source_root(flag: str, root: str | None) -> None:
     if root is not None and not (Path(root) / "meta" / "info.json").is_file():
-        raise CLIError(
+        raise UsageError(
             f"{flag}: {root} is not a LeRobot dataset folder (no meta/info.json); pass the folder the run "
             "trained on (or leave the root out to use LeRobot's cache / the hub)."
         )
@@ -202,11 +198,11 @@ def _check_repo_id(flag: str, value: str | None) -> str:
     from lerobot_anchors.data.export.common import BufferExportError, check_repo_id
 
     if not value:
-        raise CLIError(f"--{flag} is required, e.g. --{flag}=<user_or_org>/anchor_buffer.")
+        raise UsageError(f"--{flag} is required, e.g. --{flag}=<user_or_org>/anchor_buffer.")
     try:
         return check_repo_id(f"--{flag}", value)
     except BufferExportError as exc:
-        raise CLIError(str(exc)) from exc
+        raise UsageError(str(exc)) from exc
 
 
 def _manifest_path(cfg: BufferCLIConfig) -> Path:
@@ -216,20 +212,20 @@ def _manifest_path(cfg: BufferCLIConfig) -> Path:
 
 
 def validate(cfg: BufferCLIConfig) -> None:
-    """Check every flag and input file the action needs, before any work; raises :class:`CLIError`."""
+    """Check every flag and input file the action needs, before any work; raises :class:`UsageError`."""
     if cfg.action not in ACTIONS:
-        raise CLIError(f"--action={cfg.action!r} is not one of {'|'.join(ACTIONS)}; e.g. --action=export.")
+        raise UsageError(f"--action={cfg.action!r} is not one of {'|'.join(ACTIONS)}; e.g. --action=export.")
     if cfg.action == "export":
         _validate_export(cfg)
     elif cfg.action == "push":
         if not cfg.root:
-            raise CLIError("--root is required: the exported buffer folder to push.")
+            raise UsageError("--root is required: the exported buffer folder to push.")
         from lerobot_anchors.data.export import PROVENANCE_FILE
 
         if not (Path(cfg.root) / "meta" / "info.json").is_file():
-            raise CLIError(f"--root={cfg.root} is not an exported dataset (no meta/info.json).")
+            raise UsageError(f"--root={cfg.root} is not an exported dataset (no meta/info.json).")
         if not (Path(cfg.root) / PROVENANCE_FILE).is_file():
-            raise CLIError(
+            raise UsageError(
                 f"--root={cfg.root} is a LeRobot dataset but not an exported buffer (no {PROVENANCE_FILE}); "
                 "export one with --action=export."
             )
@@ -238,13 +234,13 @@ def validate(cfg: BufferCLIConfig) -> None:
             _check_repo_id("repo_id", cfg.repo_id)
     elif cfg.action == "inspect":
         if not cfg.source:
-            raise CLIError("--source is required: an exported buffer folder or a hub repo id.")
+            raise UsageError("--source is required: an exported buffer folder or a hub repo id.")
         src = Path(cfg.source)
         looks_like_repo = (
             cfg.source.count("/") == 1 and not src.is_absolute() and not cfg.source.startswith(".")
         )
         if not (src / "meta" / "info.json").is_file() and (src.exists() or not looks_like_repo):
-            raise CLIError(
+            raise UsageError(
                 f"--source={cfg.source} is neither an exported buffer folder (no meta/info.json there) nor a "
                 "hub repo id '<user>/<name>'."
             )
@@ -253,37 +249,38 @@ def validate(cfg: BufferCLIConfig) -> None:
 def _validate_export(cfg: BufferCLIConfig) -> None:
     _check_repo_id("repo_id", cfg.repo_id)
     if not cfg.root:
-        raise CLIError("--root is required: the new folder the buffer dataset is written to.")
+        raise UsageError("--root is required: the new folder the buffer dataset is written to.")
     if Path(cfg.root).exists():
-        raise CLIError(f"--root={cfg.root} already exists; LeRobot writes a dataset into a new folder.")
+        raise UsageError(f"--root={cfg.root} already exists; LeRobot writes a dataset into a new folder.")
     check_output_dir("--root", cfg.root)
     if cfg.manifest:
         if not Path(cfg.manifest).is_file():
-            raise CLIError(f"--manifest={cfg.manifest} is not a file.")
+            raise UsageError(f"--manifest={cfg.manifest} is not a file.")
     else:
         if not cfg.run_dir or cfg.task is None:
-            raise CLIError(
+            raise UsageError(
                 "export needs --run_dir=<continual output dir> and --task=<index or name>, or --manifest."
             )
         if not Path(cfg.run_dir).is_dir():
-            raise CLIError(f"--run_dir={cfg.run_dir} is not a folder.")
+            raise UsageError(f"--run_dir={cfg.run_dir} is not a folder.")
         manifest = _manifest_path(cfg)
         if not manifest.is_file():
-            raise CLIError(
+            raise UsageError(
                 f"--task={cfg.task!r}: {manifest} does not exist (no buffer was built at this boundary?)."
             )
     loaded = _load_manifest(_manifest_path(cfg), "--manifest" if cfg.manifest else "--task")  # corrupt: named
     meta = getattr(loaded, "meta", None) or {}
     if meta.get("source_mode") == "frames" or str(getattr(loaded, "sampler", "")).startswith("source-frames:"):
-        raise CLIError(
-            f"{_manifest_path(cfg)}: this boundary replayed the exported buffer "
+        raise UsageError(
+            f"{'--manifest' if cfg.manifest else '--task'}: {_manifest_path(cfg)}: this boundary replayed the "
+            "exported buffer "
             f"{meta.get('buffer_source', loaded.sampler.split(':', 1)[-1])!r} by its own frames; that export "
             "is the buffer: push or reuse it directly (--continual.buffer.source=<it>)."
         )
     if cfg.dataset.repo_id and cfg.datasets:
-        raise CLIError("pass either --dataset.repo_id (one source) or --datasets (several), not both.")
+        raise UsageError("pass either --dataset.repo_id (one source) or --datasets (several), not both.")
     if cfg.dataset.root and not cfg.dataset.repo_id:
-        raise CLIError("--dataset.root needs --dataset.repo_id too.")
+        raise UsageError("--dataset.root needs --dataset.repo_id too.")
     if cfg.dataset.repo_id:
         _parse_dataset_entry(cfg.dataset.repo_id, "--dataset.repo_id")
         _check_source_root("--dataset.root", cfg.dataset.root)
@@ -294,7 +291,7 @@ def _validate_export(cfg: BufferCLIConfig) -> None:
     if not cfg.dataset.repo_id and not cfg.datasets:
         entries = _source_entries(cfg, train_cfg)
         if not entries:
-            raise CLIError(
+            raise UsageError(
                 "no source dataset: pass --dataset.repo_id (and --dataset.root) or --datasets; "
                 "it could not be read from the run's train_config.json."
             )
@@ -303,11 +300,11 @@ def _validate_export(cfg: BufferCLIConfig) -> None:
     for name in ("context_before", "context_after"):
         value = getattr(cfg, name)
         if value is not None and value < 0:
-            raise CLIError(f"--{name}={value} must be >= 0.")
+            raise UsageError(f"--{name}={value} must be >= 0.")
     if (cfg.context_before is None) != (cfg.context_after is None):
-        raise CLIError("pass both --context_before and --context_after, or neither (policy default).")
+        raise UsageError("pass both --context_before and --context_after, or neither (policy default).")
     if cfg.policy_path and not (Path(cfg.policy_path) / "config.json").is_file():
-        raise CLIError(f"--policy_path={cfg.policy_path} has no config.json (a pretrained_model folder).")
+        raise UsageError(f"--policy_path={cfg.policy_path} has no config.json (a pretrained_model folder).")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -315,10 +312,34 @@ def _validate_export(cfg: BufferCLIConfig) -> None:
 # ---------------------------------------------------------------------------------------------------
 
 
-def _open_sources(entries: list[tuple[str, str | None, str | None]]) -> list:
+def _source_flag(cfg: BufferCLIConfig, position: int, train_cfg_path: Path | None) -> str:
+    """Where source ``position`` came from, for an error: the flag the user typed, or the run's config."""
+    if cfg.dataset.repo_id:
+        return f"--dataset.repo_id={cfg.dataset.repo_id}"
+    if cfg.datasets:
+        return f"--datasets entry {cfg.datasets[position]!r}"
+    return f"{train_cfg_path} (override with --dataset.repo_id / --dataset.root)"
+
+
+def _open_sources(
+    entries: list[tuple[str, str | None, str | None]], flags: list[str] | None = None
+) -> list:
+    """The source datasets; one that cannot be opened (missing, the hub offline) is an error that starts
+    with the flag it came from (``flags``), keeping the exit code and message of the failure itself."""
     from lerobot.datasets import LeRobotDataset
 
-    return [LeRobotDataset(r, root=root, revision=rev, video_backend="pyav") for r, root, rev in entries]
+    from lerobot_anchors.exits import EXIT_USAGE, describe
+
+    out = []
+    for pos, (r, root, rev) in enumerate(entries):
+        try:
+            out.append(LeRobotDataset(r, root=root, revision=rev, video_backend="pyav"))
+        except Exception as exc:  # noqa: BLE001 - re-raised naming the flag, classified as the contract does
+            if flags is None:
+                raise
+            code, message = describe(exc)
+            raise (UsageError if code == EXIT_USAGE else RunError)(f"{flags[pos]}: {message}") from exc
+    return out
 
 
 def _policy_delta_timestamps(policy_dir: Path, ds_meta) -> dict[str, list[float]] | None:
@@ -341,7 +362,7 @@ def run_export(cfg: BufferCLIConfig) -> Path:
     train_cfg_path = _find_train_config(run_dir) if run_dir else None
     train_cfg = _read_json_file(train_cfg_path, "--run_dir") if train_cfg_path else None
     entries = _source_entries(cfg, train_cfg)
-    sources = _open_sources(entries)
+    sources = _open_sources(entries, [_source_flag(cfg, p, train_cfg_path) for p in range(len(entries))])
 
     policy_dir = (
         Path(cfg.policy_path) if cfg.policy_path else (train_cfg_path.parent if train_cfg_path else None)
@@ -391,18 +412,11 @@ def run_export(cfg: BufferCLIConfig) -> Path:
 
 
 def _load_manifest(path: Path, flag: str = "--manifest"):
-    """The trainer's :class:`~lerobot_anchors.samplers.manifest.BufferManifest` saved at ``path``."""
+    """The trainer's :class:`~lerobot_anchors.samplers.manifest.BufferManifest` saved at ``path``; a corrupt
+    or unreadable one is a usage error naming ``flag`` and the file (``BufferManifest.load``)."""
     from lerobot_anchors.samplers.manifest import BufferManifest
 
-    try:
-        return BufferManifest.load(path)
-    except (KeyError, ValueError, TypeError) as exc:
-        raise CLIError(
-            f"{flag}: {path} is not a valid buffer manifest ({type(exc).__name__}: {exc}); restore it from the "
-            "run or rebuild it by resuming the run."
-        ) from exc
-    except OSError as exc:
-        raise CLIError(f"{flag}: cannot read {path}: {exc.strerror or exc}.") from exc
+    return BufferManifest.load(path, flag=flag)
 
 
 def _summary(loaded) -> dict[str, Any]:
@@ -445,16 +459,27 @@ def main(argv: list[str]) -> int:
     cfg = parse_config(BufferCLIConfig, argv, prog=PROG)
     validate(cfg)
 
-    from lerobot_anchors.data.export import load_buffer, push_buffer
+    from lerobot_anchors.data.export import BufferExportError, BufferPushError, load_buffer, push_buffer
 
     if cfg.action == "export":
         root = run_export(cfg)
         print(dump(_summary(load_buffer(str(root)))))
     elif cfg.action == "push":
-        url = push_buffer(cfg.root, cfg.repo_id, private=cfg.private, branch=cfg.branch)
+        flag = f"--repo_id={cfg.repo_id}" if cfg.repo_id else f"--root={cfg.root}"
+        try:
+            url = push_buffer(cfg.root, cfg.repo_id, private=cfg.private, branch=cfg.branch)
+        except BufferPushError as exc:  # the hub refused or is unreachable: names the repo and the endpoint
+            raise RunError(f"{flag}: {exc}") from exc
+        except BufferExportError as exc:  # the export's own repo id (no --repo_id) is not <user>/<name>
+            raise UsageError(f"{flag}: {exc}") from exc
         print(f"pushed {cfg.root} -> {url}")
     else:
-        loaded = load_buffer(cfg.source, root=cfg.root, revision=cfg.revision)
+        try:
+            loaded = load_buffer(cfg.source, root=cfg.root, revision=cfg.revision)
+        except FileNotFoundError as exc:  # not on this machine with the hub offline, or the download failed
+            raise RunError(f"--source={cfg.source}: {exc}") from exc
+        except ValueError as exc:  # a LeRobot dataset that is not a buffer, or a newer provenance version
+            raise UsageError(f"--source={cfg.source}: {exc}") from exc
         print(dump(_summary(loaded)))
     return 0
 

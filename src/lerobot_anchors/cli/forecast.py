@@ -15,7 +15,7 @@ the same seeds), then prints the forgetting forecast of
 how much of the new task's excess action disagreement lands on their frames. ``--json=true`` prints the
 JSON record instead of the table, ``--output=<file>`` also writes it.
 
-Every flag is checked before the policy or any frame is loaded. Exit codes (:mod:`lerobot_anchors.cli.errors`):
+Every flag is checked before the policy or any frame is loaded. Exit codes (:mod:`lerobot_anchors.exits`):
 0 done, 2 bad flags or input (nothing done; the message names the flag), 1 the mining failed.
 """
 
@@ -26,16 +26,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lerobot_anchors.cli.errors import CLIUsageError, cli_main, configure_logging, dump, parse_config
+from lerobot_anchors.cli.errors import cli_main, configure_logging, dump, parse_config
 from lerobot_anchors.config import MinerConfig
+from lerobot_anchors.errors import UsageError
 
 logger = logging.getLogger("lerobot_anchors.cli.forecast")
 
 PROG = "lerobot-anchors-forecast"
-
-
-class CLIError(CLIUsageError):
-    """A flag is missing or wrong; the message names it (exit 2)."""
 
 
 @dataclass
@@ -93,29 +90,29 @@ class ForecastCLIConfig:
 def validate(cfg: ForecastCLIConfig) -> None:
     """Flag checks that need no policy and no frames (exit 2 naming the flag)."""
     if not cfg.policy.path:
-        raise CLIError("--policy.path is required: the pretrained_model folder of the checkpoint to forecast with.")
+        raise UsageError("--policy.path is required: the pretrained_model folder of the checkpoint to forecast with.")
     p = Path(cfg.policy.path)
     if not (p / "config.json").is_file() or not (p / "model.safetensors").is_file():
-        raise CLIError(
+        raise UsageError(
             f"--policy.path={cfg.policy.path} is not a LeRobot pretrained_model folder (needs config.json and "
             "model.safetensors); pass e.g. <run>/checkpoints/task_00_<task>/pretrained_model."
         )
     if not cfg.dataset.repo_id:
-        raise CLIError("--dataset.repo_id is required: the dataset holding the old and the new task.")
+        raise UsageError("--dataset.repo_id is required: the dataset holding the old and the new task.")
     if cfg.dataset.root and not (Path(cfg.dataset.root) / "meta" / "info.json").is_file():
-        raise CLIError(f"--dataset.root={cfg.dataset.root} holds no LeRobot dataset (no meta/info.json).")
+        raise UsageError(f"--dataset.root={cfg.dataset.root} holds no LeRobot dataset (no meta/info.json).")
     if not cfg.continual.tasks:
-        raise CLIError("--continual.tasks is empty; pass the old tasks in training order, e.g. '--continual.tasks=[a,b]'.")
+        raise UsageError("--continual.tasks is empty; pass the old tasks in training order, e.g. '--continual.tasks=[a,b]'.")
     if len(set(cfg.continual.tasks)) != len(cfg.continual.tasks):
-        raise CLIError(f"--continual.tasks lists a task twice: {cfg.continual.tasks}.")
+        raise UsageError(f"--continual.tasks lists a task twice: {cfg.continual.tasks}.")
     if not cfg.new_task:
-        raise CLIError("--new_task is required: the task about to be trained.")
+        raise UsageError("--new_task is required: the task about to be trained.")
     if cfg.new_task in cfg.continual.tasks:
-        raise CLIError(f"--new_task={cfg.new_task!r} is one of --continual.tasks; the new task must be a task not yet trained.")
+        raise UsageError(f"--new_task={cfg.new_task!r} is one of --continual.tasks; the new task must be a task not yet trained.")
     if cfg.continual.heldout_episodes < 0:
-        raise CLIError(f"--continual.heldout_episodes={cfg.continual.heldout_episodes} must be >= 0.")
+        raise UsageError(f"--continual.heldout_episodes={cfg.continual.heldout_episodes} must be >= 0.")
     if cfg.seed < 0:
-        raise CLIError(f"--seed={cfg.seed} must be >= 0.")
+        raise UsageError(f"--seed={cfg.seed} must be >= 0.")
     cfg.continual.miner.validate()
 
 
@@ -143,20 +140,20 @@ def run_forecast(cfg: ForecastCLIConfig) -> dict[str, Any]:
     try:
         meta = LeRobotDatasetMetadata(cfg.dataset.repo_id, root=root, revision=cfg.dataset.revision)
     except Exception as e:  # noqa: BLE001 - re-raised naming the flag
-        raise CLIError(f"--dataset.repo_id={cfg.dataset.repo_id} (root={root}): could not read it: {e}") from e
+        raise UsageError(f"--dataset.repo_id={cfg.dataset.repo_id} (root={root}): could not read it: {e}") from e
     available = list(meta.tasks.index)
     validate_tasks_against_dataset(list(cfg.continual.tasks), available, cfg.dataset.repo_id)
     if cfg.new_task not in available:
-        raise CLIError(f"--new_task={cfg.new_task!r} is not a task of {cfg.dataset.repo_id}; its tasks are {available}.")
+        raise UsageError(f"--new_task={cfg.new_task!r} is not a task of {cfg.dataset.repo_id}; its tasks are {available}.")
     policy_cfg = PreTrainedConfig.from_pretrained(cfg.policy.path)
     if policy_cfg.type not in ADAPTERS:
-        raise CLIError(
+        raise UsageError(
             f"--policy.path: policy type {policy_cfg.type!r} has no adapter for mining; supported: {sorted(ADAPTERS)}."
         )
     mc = cfg.continual.miner
     rule = mc.disagreement_threshold or DEFAULT_DISAGREEMENT_THRESHOLD.get(policy_cfg.type, "heldout")
     if rule == "heldout" and cfg.continual.heldout_episodes < 1:
-        raise CLIError(
+        raise UsageError(
             "--continual.miner.disagreement_threshold=heldout needs --continual.heldout_episodes>=1 (the run's "
             "held-out episodes), or pass --continual.miner.disagreement_threshold=top_share."
         )
@@ -205,7 +202,7 @@ def run_forecast(cfg: ForecastCLIConfig) -> dict[str, Any]:
         if rule == "heldout":
             ho = np.concatenate([frames[t].heldout for t in cfg.continual.tasks])
             if not len(ho):
-                raise CLIError("--continual.heldout_episodes: the old tasks have no held-out frames; use top_share.")
+                raise UsageError("--continual.heldout_episodes: the old tasks have no held-out frames; use top_share.")
             heldout = enc(ho, mc.denoise_level, cfg.seed + 2)["disagreement"]
     result = mine_anchors(
         old_lat,
@@ -270,7 +267,7 @@ def main(argv: list[str]) -> int:
     cfg = parse_config(ForecastCLIConfig, argv, prog=PROG)
     validate(cfg)
     if cfg.output and Path(cfg.output).is_dir():
-        raise CLIError(f"--output={cfg.output} is a folder; pass a file path for the JSON record.")
+        raise UsageError(f"--output={cfg.output} is a folder; pass a file path for the JSON record.")
     record = run_forecast(cfg)
     if cfg.output:
         from lerobot_anchors.utils import atomic_write_json

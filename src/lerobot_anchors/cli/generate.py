@@ -10,7 +10,7 @@
 ``--vocabulary`` is the conditioning vocabulary (one-hot positions), default = ``--tasks``. Evaluate with
 ``--env.task`` set to the same list (comma-separated) so the conditioning vectors agree. Every flag is
 checked before any simulator or dataset work (unknown suites/tasks are listed, the output folder must be
-new and writable). Exit codes (:mod:`lerobot_anchors.cli.errors`): 0 done; 2 bad flags (nothing written);
+new and writable). Exit codes (:mod:`lerobot_anchors.exits`): 0 done; 2 bad flags (nothing written);
 1 generation failed, or some task got fewer successful demos than asked (that dataset is still written,
 and its report says so). The dataset folder appears only when complete (written to a hidden
 ``.<name>.partial-<pid>`` sibling, renamed at the end); ``--debug`` shows the traceback of an error.
@@ -25,24 +25,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lerobot_anchors.cli.errors import (
-    CLIRuntimeError,
-    CLIUsageError,
-    check_output_dir,
-    cli_main,
-    configure_logging,
-    parse_config,
-)
-from lerobot_anchors.data.generate import GenerationError
-from lerobot_anchors.envs.extras import MissingExtraError
+from lerobot_anchors.cli.errors import check_output_dir, cli_main, configure_logging, parse_config
+from lerobot_anchors.errors import RunError, UsageError
 
 logger = logging.getLogger("lerobot_anchors.cli.generate")
 
 PROG = "lerobot-anchors-generate"
-
-
-class GenerateCLIError(CLIUsageError):
-    """A flag is wrong; the message names it and the allowed values (exit 2)."""
 
 
 @dataclass
@@ -96,25 +84,25 @@ class GenerateConfig:
 
         suites = available_suites()
         if self.suite not in suites:
-            raise GenerateCLIError(
+            raise UsageError(
                 f"--suite={self.suite!r} is not a known suite; allowed: {', '.join(suites)}."
             )
         if self.conditioning not in CONDITIONINGS:
-            raise GenerateCLIError(
+            raise UsageError(
                 f"--conditioning={self.conditioning!r} is not known; allowed: {', '.join(CONDITIONINGS)}."
             )
         if self.episodes_per_task < 1:
-            raise GenerateCLIError(f"--episodes_per_task={self.episodes_per_task} must be >= 1.")
+            raise UsageError(f"--episodes_per_task={self.episodes_per_task} must be >= 1.")
         if not (math.isfinite(self.max_attempts_factor) and self.max_attempts_factor >= 1):
-            raise GenerateCLIError(
+            raise UsageError(
                 f"--max_attempts_factor={self.max_attempts_factor} must be a finite number >= 1 (attempts per demo)."
             )
         if self.hold_steps is not None and self.hold_steps < -1:
-            raise GenerateCLIError(f"--hold_steps={self.hold_steps} must be >= 0 (or -1 for whole episodes).")
+            raise UsageError(f"--hold_steps={self.hold_steps} must be >= 0 (or -1 for whole episodes).")
         if self.episode_length is not None and self.episode_length < 1:
-            raise GenerateCLIError(f"--episode_length={self.episode_length} must be >= 1.")
+            raise UsageError(f"--episode_length={self.episode_length} must be >= 1.")
         if not self.repo_id or self.repo_id.count("/") != 1 or not all(self.repo_id.split("/")):
-            raise GenerateCLIError(
+            raise UsageError(
                 f"--repo_id={self.repo_id!r} must look like '<user>/<name>', e.g. local/fetch_goals."
             )
         options = self.suite_options
@@ -122,14 +110,14 @@ class GenerateConfig:
             try:
                 options = json.loads(options)
             except json.JSONDecodeError as e:
-                raise GenerateCLIError(f"--suite_options={options!r} is not JSON: {e}.") from e
+                raise UsageError(f"--suite_options={options!r} is not JSON: {e}.") from e
         if not isinstance(options, dict):
-            raise GenerateCLIError(
+            raise UsageError(
                 f"--suite_options={options!r} must be an object, e.g. '{{\"block_range\": 0.03}}'."
             )
         reserved = sorted({"tasks", "conditioning", "episode_length"} & set(options))
         if reserved:
-            raise GenerateCLIError(f"--suite_options sets {reserved}: use the --{reserved[0]} flag instead.")
+            raise UsageError(f"--suite_options sets {reserved}: use the --{reserved[0]} flag instead.")
 
         # The full task list of the suite, for the error messages.
         probe = make_suite(self.suite)
@@ -139,16 +127,16 @@ class GenerateConfig:
         for flag, names in (("--tasks", tasks), ("--vocabulary", vocab)):
             unknown = [t for t in names if t not in all_tasks]
             if unknown:
-                raise GenerateCLIError(
+                raise UsageError(
                     f"{flag} names unknown {self.suite} task(s) {unknown}; allowed: {','.join(all_tasks)}."
                 )
             if len(set(names)) != len(names):
-                raise GenerateCLIError(f"{flag} lists a task more than once: {names}.")
+                raise UsageError(f"{flag} lists a task more than once: {names}.")
         missing = [t for t in tasks if t not in vocab]
         if missing:
-            raise GenerateCLIError(f"--tasks {missing} are not in --vocabulary {vocab}; add them.")
+            raise UsageError(f"--tasks {missing} are not in --vocabulary {vocab}; add them.")
         if self.root is not None and Path(self.root).exists():
-            raise GenerateCLIError(
+            raise UsageError(
                 f"--root={self.root!r} already exists; LeRobot creates it: pick a new folder."
             )
         check_output_dir("--root", self.output_root())
@@ -159,11 +147,11 @@ class GenerateConfig:
         try:
             built = make_suite(self.suite, **kwargs)  # validates the suite options too
         except (SuiteConfigError, TypeError) as e:
-            raise GenerateCLIError(f"--suite_options / --suite={self.suite}: {e}") from e
+            raise UsageError(f"--suite_options / --suite={self.suite}: {e}") from e
         except Exception as e:  # e.g. the language model is not installed
-            raise GenerateCLIError(str(e)) from e
+            raise UsageError(str(e)) from e
         if self.video and not any(ft.get("dtype") == "image" for ft in built.features().values()):
-            raise GenerateCLIError(
+            raise UsageError(
                 f"--video=true but --suite={self.suite} has no camera with these options; add "
                 "--suite_options='{\"obs_type\": \"pixels_agent_pos\"}' (or drop --video)."
             )
@@ -172,14 +160,14 @@ class GenerateConfig:
 
 
 def run(cfg: GenerateConfig) -> int:
-    """Validate (raises :class:`GenerateCLIError`), generate, print the summary; the process exit code."""
+    """Validate (raises :class:`UsageError`), generate, print the summary; the process exit code."""
     from lerobot_anchors.data.generate import generate_dataset
     from lerobot_anchors.envs.common import make_suite
 
     kwargs = cfg.validate()
     root = cfg.output_root()
     if cfg.root is None and root.exists():
-        raise GenerateCLIError(
+        raise UsageError(
             f"{root} (the default for --repo_id={cfg.repo_id}) already exists; pass --root."
         )
     suite = make_suite(cfg.suite, **kwargs)
@@ -209,7 +197,7 @@ def run(cfg: GenerateConfig) -> int:
             for t in report.tasks
             if t.successes < cfg.episodes_per_task
         ]
-        raise CLIRuntimeError(
+        raise RunError(
             f"only {', '.join(short)} successful demos within --max_attempts_factor={cfg.max_attempts_factor}; "
             f"the dataset at {root} has what was generated. Raise --max_attempts_factor (or lower "
             "--episodes_per_task) and generate into a new --root."
@@ -217,7 +205,7 @@ def run(cfg: GenerateConfig) -> int:
     return 0
 
 
-@cli_main(PROG, usage_errors=(GenerationError, MissingExtraError))
+@cli_main(PROG)
 def main(argv: list[str]) -> int:
     """``lerobot-anchors-generate``: parse, validate (exit 2), generate (exit 1 when it fails)."""
     configure_logging()

@@ -14,7 +14,7 @@ Tasks and counts come from :func:`lerobot_anchors.data.tasks.split_by_task`, the
 splits tasks with, so what is listed is what a run sees. Several datasets (``--datasets``, the form of
 ``--continual.datasets``) are concatenated like in a run.
 
-Exit codes (:mod:`lerobot_anchors.cli.errors`): 0 listed; 2 a bad flag, a folder that is not a dataset, or
+Exit codes (:mod:`lerobot_anchors.exits`): 0 listed; 2 a bad flag, a folder that is not a dataset, or
 a dataset a continual run cannot split (an episode with several tasks, a task in two datasets); 1 the
 metadata could not be read.
 """
@@ -26,15 +26,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from lerobot_anchors.cli.errors import CLIUsageError, cli_main, configure_logging, dump, parse_config
+from lerobot_anchors.cli.errors import cli_main, configure_logging, dump, parse_config
+from lerobot_anchors.errors import UsageError
 
 logger = logging.getLogger("lerobot_anchors.cli.tasks")
 
 PROG = "lerobot-anchors-tasks"
-
-
-class TasksCLIError(CLIUsageError):
-    """A flag or a dataset is wrong; the message names it and the fix (exit 2)."""
 
 
 @dataclass
@@ -68,33 +65,30 @@ class TasksCLIConfig:
 
 def _entries(cfg: TasksCLIConfig) -> list[tuple[str, str | None, str | None]]:
     """``(repo_id, root, revision)`` of every dataset to list, checked before any metadata is read."""
-    from lerobot_anchors.cli.buffer import CLIError, _parse_dataset_entry
+    from lerobot_anchors.cli.buffer import _parse_dataset_entry
 
     out: list[tuple[str, str | None, str | None]] = []
-    try:
-        if cfg.dataset.repo_id:
-            repo_id, _ = _parse_dataset_entry(cfg.dataset.repo_id, "--dataset.repo_id")
-            out.append((repo_id, cfg.dataset.root, cfg.dataset.revision))
-        elif cfg.dataset.root:
-            raise TasksCLIError("--dataset.root needs --dataset.repo_id too (any '<user>/<name>', e.g. local/data).")
-        for entry in cfg.datasets:
-            repo_id, root = _parse_dataset_entry(entry, "--datasets")
-            out.append((repo_id, root, cfg.dataset.revision))
-    except CLIError as e:
-        raise TasksCLIError(str(e)) from None
+    if cfg.dataset.repo_id:
+        repo_id, _ = _parse_dataset_entry(cfg.dataset.repo_id, "--dataset.repo_id")
+        out.append((repo_id, cfg.dataset.root, cfg.dataset.revision))
+    elif cfg.dataset.root:
+        raise UsageError("--dataset.root needs --dataset.repo_id too (any '<user>/<name>', e.g. local/data).")
+    for entry in cfg.datasets:
+        repo_id, root = _parse_dataset_entry(entry, "--datasets")
+        out.append((repo_id, root, cfg.dataset.revision))
     if not out:
-        raise TasksCLIError(
+        raise UsageError(
             "no dataset: pass --dataset.repo_id=<user>/<name> (and --dataset.root=<folder> for a local one), "
             "or --datasets=[repo_id@root,...]."
         )
     for flag, (_, root, _) in zip(["--dataset.root"] + [f"--datasets entry {e!r}" for e in cfg.datasets], out):
         if root is not None and not (Path(root) / "meta" / "info.json").is_file():
-            raise TasksCLIError(
+            raise UsageError(
                 f"{flag}: {root} is not a LeRobot dataset folder (no meta/info.json); pass the folder "
                 "lerobot-record (or LeRobotDataset.create) wrote."
             )
     if isinstance(cfg.heldout_episodes, bool) or cfg.heldout_episodes < 0:
-        raise TasksCLIError(f"--heldout_episodes={cfg.heldout_episodes!r} must be an integer >= 0.")
+        raise UsageError(f"--heldout_episodes={cfg.heldout_episodes!r} must be an integer >= 0.")
     return out
 
 
@@ -106,7 +100,7 @@ def _open_metas(entries: list[tuple[str, str | None, str | None]]) -> list[Any]:
         try:
             metas.append(LeRobotDatasetMetadata(repo_id, root=root, revision=revision))
         except Exception as e:  # noqa: BLE001 - re-raised naming the dataset and the flag
-            raise TasksCLIError(
+            raise UsageError(
                 f"could not read dataset {repo_id!r} (root={root}): {type(e).__name__}: {e}. Check "
                 "--dataset.repo_id/--dataset.root or the --datasets entries."
             ) from e
@@ -116,7 +110,7 @@ def _open_metas(entries: list[tuple[str, str | None, str | None]]) -> list[Any]:
 def list_tasks(metas: list[Any], names: list[str], heldout_episodes: int = 1) -> dict[str, Any]:
     """Every task of ``metas`` (in order of first appearance) with its dataset, episodes and frames.
 
-    Raises :class:`TasksCLIError` when a continual run could not split the data (an episode with several
+    Raises :class:`UsageError` when a continual run could not split the data (an episode with several
     tasks, a task string in two datasets), naming the dataset.
     """
     import numpy as np
@@ -126,15 +120,14 @@ def list_tasks(metas: list[Any], names: list[str], heldout_episodes: int = 1) ->
     try:
         split = split_by_task(metas, None, 0)
     except ValueError as e:
-        raise TasksCLIError(f"{e} Re-record or split those episodes before a continual run.") from None
-    ep_offsets = split.episode_offsets
-    dataset_of_episode = np.searchsorted(ep_offsets[1:], np.arange(ep_offsets[-1]), side="right")
+        raise UsageError(f"{e} Re-record or split those episodes before a continual run.") from None
+    dataset_of_episode = split.dataset_of_episode(np.arange(len(split.episode_from)))
     tasks = []
     for pos, task in enumerate(split.available_tasks):
         eps = split.episodes(task)
         where = sorted({int(p) for p in dataset_of_episode[eps]})
         if len(where) > 1:
-            raise TasksCLIError(
+            raise UsageError(
                 f"task {task!r} is in datasets {[names[p] for p in where]}; a continual run needs each task "
                 "string in one dataset: merge them (lerobot-edit-dataset) or rename the task in one."
             )

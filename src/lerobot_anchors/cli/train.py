@@ -7,7 +7,7 @@ Works as ``lerobot-continual-train ...``, ``accelerate launch $(which lerobot-co
 
 
 def main() -> None:
-    from lerobot_anchors.cli.errors import take_debug_flag
+    from lerobot_anchors.exits import take_debug_flag
 
     take_debug_flag()
     # Importing these registers the ``--policy.type`` / ``--env.type`` choices, which a script that is

@@ -38,6 +38,7 @@ import numpy as np
 
 from lerobot_anchors.data.export.atomic import atomic_output_dir
 from lerobot_anchors.envs.base import ScriptedSuite
+from lerobot_anchors.errors import UsageError
 from lerobot_anchors.utils import atomic_write_json
 
 logger = logging.getLogger(__name__)
@@ -52,7 +53,7 @@ _OBS_TO_FEATURE = {
 }
 
 
-class GenerationError(ValueError):
+class GenerationError(UsageError):
     """Bad generation arguments; the message names the argument."""
 
 

@@ -9,7 +9,8 @@ datasets, and it only needs numpy (the samplers import it).
 
 Several source datasets are concatenated into one global index space by offsetting each one's indices
 by the sizes (``total_frames``) of those before it (:class:`MultiDatasetIndex`); samplers never see the
-difference.
+difference. Episode ids are concatenated the same way. Every offset of the package follows the one
+convention documented on :class:`GlobalFrames` and computed by :func:`dataset_offsets`.
 """
 
 from __future__ import annotations
@@ -27,16 +28,54 @@ HELDOUT_FLAG = "--continual.heldout_episodes"
 
 
 # ── Multi-dataset offsets ──────────────────────────────────────────────────────────────────────────
+# The convention (see GlobalFrames): ``offsets[p]`` is where dataset ``p`` starts, one value per dataset.
+
+
+def dataset_offsets(counts: Sequence[int] | np.ndarray) -> np.ndarray:
+    """Where each of several concatenated datasets starts: ``[0, c0, c0 + c1, ...]`` (one per dataset).
+
+    ``counts`` are the datasets' sizes in whatever is concatenated (``total_frames`` for frames,
+    ``total_episodes`` for episode ids); the result has one offset per dataset, as every ``offsets``
+    of this package does (the total is ``offsets[-1] + counts[-1]``, never a last entry).
+    """
+    c = np.asarray(counts, dtype=np.int64).reshape(-1)
+    return np.concatenate([[0], np.cumsum(c)])[: len(c)].astype(np.int64)
+
+
+def offsets_to_global(
+    offsets: np.ndarray, dataset_pos: int | np.ndarray, local: int | np.ndarray
+) -> np.ndarray:
+    """``offsets[dataset_pos] + local``: a dataset's own id (frame ``index``, episode) as a global one."""
+    table = np.asarray(offsets, dtype=np.int64)
+    return table[np.asarray(dataset_pos, dtype=np.int64)] + np.asarray(local, dtype=np.int64)
+
+
+def offsets_to_local(
+    offsets: np.ndarray, sizes: np.ndarray, global_index: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(dataset position, own id)`` of global ids: the first dataset whose range ends after each.
+
+    Dataset ``p`` owns ``[offsets[p], offsets[p] + sizes[p])``, so empty datasets own nothing. The ids
+    must be below the last end; callers check that and name what they cover in the error. With
+    explicit, non-contiguous offsets an id in a gap gets the next dataset and a negative own id, which
+    the caller's lookup of that dataset refuses.
+    """
+    starts = np.asarray(offsets, dtype=np.int64)
+    ends = starts + np.asarray(sizes, dtype=np.int64)
+    g = np.asarray(global_index, dtype=np.int64)
+    pos = np.searchsorted(ends, g, side="right")
+    return pos, g - starts[pos]
 
 
 @dataclass(frozen=True)
 class MultiDatasetIndex:
     """Concatenate several datasets' global frame indices into one index space.
 
-    Dataset ``p`` owns the global range ``[offsets[p], offsets[p] + sizes[p])``. ``sizes`` are the
-    datasets' ``meta.total_frames`` (the range of their ``index`` column), *not* the number of
-    selected frames of an ``episodes=`` subset: offsets must not depend on which episodes are loaded,
-    or a buffer manifest saved in one run would point at other frames in the next.
+    Dataset ``p`` owns the global range ``[offsets[p], offsets[p] + sizes[p])`` (``offsets`` from
+    :func:`dataset_offsets`, one per dataset). ``sizes`` are the datasets' ``meta.total_frames`` (the
+    range of their ``index`` column), *not* the number of selected frames of an ``episodes=`` subset:
+    offsets must not depend on which episodes are loaded, or a buffer manifest saved in one run would
+    point at other frames in the next.
     """
 
     sizes: tuple[int, ...]
@@ -49,7 +88,7 @@ class MultiDatasetIndex:
         if any(s < 0 for s in sizes):
             raise ValueError(f"MultiDatasetIndex sizes must be >= 0, got {sizes}.")
         object.__setattr__(self, "sizes", sizes)
-        object.__setattr__(self, "offsets", np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64))
+        object.__setattr__(self, "offsets", dataset_offsets(sizes))
 
     @classmethod
     def from_metas(cls, metas: Sequence[Any]) -> MultiDatasetIndex:
@@ -59,7 +98,7 @@ class MultiDatasetIndex:
     @property
     def total(self) -> int:
         """Size of the concatenated index space."""
-        return int(self.offsets[-1])
+        return int(self.offsets[-1]) + self.sizes[-1]
 
     def __len__(self) -> int:
         return len(self.sizes)
@@ -75,7 +114,7 @@ class MultiDatasetIndex:
             raise IndexError(
                 f"index {index} out of range for dataset position(s) {dataset_pos} (sizes {self.sizes})."
             )
-        out = self.offsets[pos] + idx
+        out = offsets_to_global(self.offsets, pos, idx)
         return int(out) if out.ndim == 0 else out
 
     def to_local(self, global_index: int | np.ndarray) -> tuple[int, int] | tuple[np.ndarray, np.ndarray]:
@@ -83,8 +122,7 @@ class MultiDatasetIndex:
         g = np.asarray(global_index, dtype=np.int64)
         if np.any((g < 0) | (g >= self.total)):
             raise IndexError(f"global index {global_index} out of range [0, {self.total}).")
-        pos = np.searchsorted(self.offsets, g, side="right") - 1
-        local = g - self.offsets[pos]
+        pos, local = offsets_to_local(self.offsets, np.asarray(self.sizes, dtype=np.int64), g)
         if g.ndim == 0:
             return int(pos), int(local)
         return pos, local
@@ -94,9 +132,18 @@ class MultiDatasetIndex:
 class GlobalFrames:
     """The one mapping between global frame indices and (dataset, episode, frame in episode).
 
-    Global frame ``g`` of dataset ``p`` is ``index.offsets[p] + local`` (``local`` is that dataset's own
+    Global frame ``g`` of dataset ``p`` is ``frame_offsets[p] + local`` (``local`` is that dataset's own
     ``index`` column); global episode ``e`` of dataset ``p`` is ``episode_offsets[p] + episode_index``.
     Every module that needs "which episode / which frame of its episode is global frame g" asks this.
+
+    Offsets, the one convention for frames and episodes alike (:func:`dataset_offsets`): one value per
+    dataset, ``offsets[p]`` = the sum of the counts (``total_frames``, ``total_episodes``) of the
+    datasets before ``p``, so ``offsets[0] == 0`` and the total is not an entry. The counts are of the
+    whole datasets, never of a loaded ``episodes=`` subset, so a manifest's ids mean the same frames in
+    every run on the same datasets. A buffer export records each source's frame offset
+    (``provenance["sources"][k]["offset"]``), and a trainer whose index space differs passes its own
+    (``export_buffer(offsets=)``, ``LoadedBuffer.global_indices``); both map ids with
+    :func:`offsets_to_global` / :func:`offsets_to_local`.
     """
 
     index: MultiDatasetIndex
@@ -108,15 +155,12 @@ class GlobalFrames:
         metas = [_as_meta(m) for m in metas]
         counts = [int(m.total_episodes) for m in metas]
         starts = tuple(np.asarray(m.episodes["dataset_from_index"], dtype=np.int64) for m in metas)
-        return cls(
-            MultiDatasetIndex.from_metas(metas),
-            np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64),
-            starts,
-        )
+        return cls(MultiDatasetIndex.from_metas(metas), dataset_offsets(counts), starts)
 
     @property
     def frame_offsets(self) -> np.ndarray:
-        return self.index.offsets[:-1]
+        """Where each dataset starts in the global frame index space (one per dataset)."""
+        return self.index.offsets
 
     def locate(self, global_index: int | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(dataset position, episode index within that dataset, frame index within the episode)."""
@@ -136,7 +180,7 @@ class GlobalFrames:
         return int(self.locate(global_index)[2][0])
 
     def global_episode(self, dataset_pos: int, episode_index: int | np.ndarray) -> int | np.ndarray:
-        out = self.episode_offsets[dataset_pos] + np.asarray(episode_index, dtype=np.int64)
+        out = offsets_to_global(self.episode_offsets, dataset_pos, episode_index)
         return int(out) if out.ndim == 0 else out
 
 
@@ -247,8 +291,9 @@ class TaskSplit:
     """Episodes and global frames of each task, with the last episodes of each task held out.
 
     Episode ids are the datasets' ``episode_index`` values; with several datasets they are offset by the
-    episode counts of the datasets before (``episode_offsets``), like frame indices are offset by
-    ``index.offsets``. Build it with :func:`split_by_task`.
+    episode counts of the datasets before (``episode_offsets``, one per dataset, as
+    :attr:`GlobalFrames.episode_offsets`), like frame indices are offset by ``index.offsets``. Build it
+    with :func:`split_by_task`.
     """
 
     tasks: list[str]
@@ -260,6 +305,12 @@ class TaskSplit:
     episode_of_frame: np.ndarray
     index: MultiDatasetIndex
     episode_offsets: np.ndarray
+
+    def dataset_of_episode(self, episodes: int | np.ndarray) -> np.ndarray:
+        """Position of the dataset each global episode id belongs to."""
+        eps = np.atleast_1d(np.asarray(episodes, dtype=np.int64))
+        counts = np.diff(np.append(self.episode_offsets, len(self.episode_from)))
+        return offsets_to_local(self.episode_offsets, counts, eps)[0]
 
     def _check(self, task: str) -> None:
         if task not in self.episodes_by_task:
@@ -338,7 +389,6 @@ def split_by_task(
     index = MultiDatasetIndex.from_metas(metas)
 
     ep_from, ep_to, ep_task = [], [], []
-    episode_offsets = [0]
     for pos, m in enumerate(metas):
         table = _episode_table(m)
         n_eps = int(m.total_episodes)
@@ -360,7 +410,6 @@ def split_by_task(
         ep_from.append(f + index.offsets[pos])
         ep_to.append(t + index.offsets[pos])
         ep_task.extend(names)
-        episode_offsets.append(episode_offsets[-1] + n_eps)
 
     episode_from = np.concatenate(ep_from)
     episode_to = np.concatenate(ep_to)
@@ -416,5 +465,5 @@ def split_by_task(
         episode_to=episode_to,
         episode_of_frame=episode_of_frame,
         index=index,
-        episode_offsets=np.asarray(episode_offsets, dtype=np.int64),
+        episode_offsets=dataset_offsets([int(m.total_episodes) for m in metas]),
     )

@@ -1,8 +1,9 @@
 """Serve LeRobot delta-timestamp windows from in-memory tensors.
 
-``LeRobotDataset.__getitem__`` with delta windows costs ~2.3 ms per frame on our 2-core machines
-(~150 ms for a batch of 64, more than a small diffusion training step), and there are no spare cores
-for DataLoader workers. For datasets that fit in memory, :class:`InMemoryWindowDataset` loads every
+``LeRobotDataset.__getitem__`` with delta windows builds every frame's windows with its own queries of
+the underlying dataset (measured at ~2.3 ms per frame on a 2-core CPU host: ~150 ms for a batch of 64,
+more than a small diffusion training step), and a continual run may have no spare cores for DataLoader
+workers to hide that behind. For datasets that fit in memory, :class:`InMemoryWindowDataset` loads every
 column once into one contiguous torch tensor and builds whole batches with tensor indexing.
 
 It returns exactly what LeRobot returns (verified frame by frame in ``tests/test_windows.py``), with

@@ -35,6 +35,8 @@ from functools import lru_cache
 from importlib.metadata import entry_points
 from typing import TYPE_CHECKING, Any
 
+from lerobot_anchors.errors import UsageError
+
 if TYPE_CHECKING:  # pragma: no cover - typing only
     from lerobot_anchors.envs.base import ScriptedSuite
 
@@ -103,7 +105,7 @@ BUILTIN_SUITES: dict[str, SuiteSpec] = {
 SUITES: dict[str, Callable[..., ScriptedSuite]] = {}
 
 
-class SuiteConfigError(ValueError):
+class SuiteConfigError(UsageError):
     """A suite, task or option name is invalid; the message lists the allowed values."""
 
 

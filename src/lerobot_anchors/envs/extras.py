@@ -32,8 +32,12 @@ class MissingExtraError(ImportError):
 
     Deliberately not a ``ValueError``: draccus (LeRobot's parser) turns a ``ValueError``/``TypeError``
     raised while it builds ``--env.*`` into a bare "Couldn't instantiate class", which would hide the
-    install command; an ``ImportError`` reaches the user with its message.
+    install command; an ``ImportError`` reaches the user with its message. Still a usage error for the
+    console scripts (exit 2: the fix is the ``pip install`` it names), said by ``exit_code`` as
+    :class:`lerobot_anchors.errors.UsageError` says it.
     """
+
+    exit_code: int = 2
 
 
 def install_command(extra: str) -> str:

@@ -30,7 +30,6 @@ import numpy as np  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 from gymnasium_robotics.envs.fetch.pick_and_place import MujocoFetchPickAndPlaceEnv  # noqa: E402
 
-from lerobot_anchors import compat  # noqa: E402
 from lerobot_anchors.envs.conditioning import conditioning_vector  # noqa: E402
 from lerobot_anchors.envs.fetch_tasks import (  # noqa: E402
     AGENT_POS_DIM,
@@ -39,11 +38,12 @@ from lerobot_anchors.envs.fetch_tasks import (  # noqa: E402
     TASKS,
     goal_position,
 )
+from lerobot_anchors.envs.sim_fixes import fetch_mujoco_utils  # noqa: E402
 
 # gymnasium-robotics' joint helpers, or (under MuJoCo >= 3.12, where they fail) int-comparing copies of
-# them: ``compat.fetch_mujoco_utils``. Used only by our subclass (through its ``_utils``), never patched
+# them: ``sim_fixes.fetch_mujoco_utils``. Used only by our subclass (through its ``_utils``), never patched
 # into gymnasium-robotics.
-_UTILS = compat.fetch_mujoco_utils()
+_UTILS = fetch_mujoco_utils()
 
 # A camera framing the table top for the (optional) policy images and eval videos.
 CAMERA_CONFIG = {"distance": 1.0, "azimuth": 135.0, "elevation": -35.0, "lookat": np.array([1.34, 0.75, 0.5])}

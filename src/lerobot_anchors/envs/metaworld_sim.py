@@ -19,7 +19,6 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from lerobot_anchors import compat
 from lerobot_anchors.envs.common import SuiteConfigError, check_choice
 from lerobot_anchors.envs.conditioning import conditioning_names, conditioning_vector
 from lerobot_anchors.envs.metaworld_scenes import (
@@ -37,6 +36,7 @@ from lerobot_anchors.envs.metaworld_scenes import (
     parse_task_list,
     task_description,
 )
+from lerobot_anchors.envs.sim_fixes import patch_metaworld_mocap_welds
 
 logger = logging.getLogger(__name__)
 
@@ -75,14 +75,14 @@ choose_headless_gl()
 def _metaworld() -> tuple[dict[str, type], dict[str, type], type]:
     """Import MetaWorld once: (task -> env class, task -> scripted policy class, Task).
 
-    Also applies ``compat.patch_metaworld_mocap_welds`` (MetaWorld 3.0.0 under MuJoCo >= 3.17, where a
+    Also applies ``sim_fixes.patch_metaworld_mocap_welds`` (MetaWorld 3.0.0 under MuJoCo >= 3.17, where a
     weld's ``eq_data`` grew from 11 to 12 values and every env constructor fails); a no-op elsewhere.
     """
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
     from metaworld.policies import ENV_POLICY_MAP
     from metaworld.types import Task
 
-    compat.patch_metaworld_mocap_welds()
+    patch_metaworld_mocap_welds()
     return dict(ALL_V3_ENVIRONMENTS), dict(ENV_POLICY_MAP), Task
 
 

@@ -460,17 +460,19 @@ def concentrations(
 # Aggregation over runs
 # --------------------------------------------------------------------------------------------------------
 def mean_sem(values: Any) -> tuple[float, float]:
-    """Mean and standard error of the mean, ignoring NaN/None.
+    """Mean and standard error of the mean, ignoring NaN/None: the one SEM of the package.
 
-    ``SEM = std(ddof=1) / sqrt(n)`` as used for the paper's error bars; 0 for a single value and
-    ``(nan, nan)`` when no finite value is given.
+    ``SEM = std(ddof=1) / sqrt(n)`` as used for the paper's error bars. A single value has no spread
+    estimate, so its SEM is NaN (not 0, which would read as "no uncertainty"; results JSON writes it as
+    ``null``); ``(nan, nan)`` when no finite value is given. :mod:`lerobot_anchors.eval.stats` builds its
+    per-run and per-task SEMs on this function.
     """
     arr = np.asarray([np.nan if v is None else v for v in np.ravel(np.asarray(values, dtype=object))], float)
     arr = arr[np.isfinite(arr)]
     if arr.size == 0:
         return float("nan"), float("nan")
     if arr.size == 1:
-        return float(arr[0]), 0.0
+        return float(arr[0]), float("nan")
     return float(arr.mean()), float(arr.std(ddof=1) / math.sqrt(arr.size))
 
 

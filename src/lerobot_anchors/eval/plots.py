@@ -1,4 +1,5 @@
-"""Figures for continual-learning runs and studies; every function writes one PNG and returns its path.
+"""Figures for continual-learning runs (training plots and mining diagnostics); every function writes one PNG and
+returns its path.
 
 Figures are drawn with matplotlib's object-oriented API on an Agg canvas (``matplotlib.figure.Figure``),
 never through ``pyplot``: this works headless, does not change the caller's global backend, and does not
@@ -11,7 +12,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -25,13 +26,11 @@ from lerobot_anchors.eval.metrics import _as_success_matrix, _check_names, pairw
 logger = logging.getLogger(__name__)
 
 __all__ = [
-    "plot_comparison",
     "plot_delta_histogram",
     "plot_latent_pca",
     "plot_loss_matrix",
     "plot_step2_diagnostics",
     "plot_success_matrix",
-    "plot_sweep",
     "plot_task_curves",
 ]
 
@@ -106,7 +105,9 @@ def plot_success_matrix(
     return _save(fig, path)
 
 
-def plot_loss_matrix(loss: Any, task_names: Sequence[str], path: str | Path, title: str | None = None) -> Path:
+def plot_loss_matrix(
+    loss: Any, task_names: Sequence[str], path: str | Path, title: str | None = None
+) -> Path:
     """Heatmap of the held-out loss matrix ``L[i, j]`` (task ``i``'s held-out loss after training task ``j``).
 
     The forgetting picture of a run without a simulator: a row that gets brighter to the right of its
@@ -346,121 +347,6 @@ def _collect_deltas(x: Any) -> np.ndarray:
     )
 
 
-def _mean_sem_of(value: Any, where: str) -> tuple[float, float]:
-    """Accept ``(mean, sem)`` tuples or ``summarize_runs`` entries ``{"mean", "sem", ...}``."""
-    if isinstance(value, Mapping):
-        if "mean" not in value:
-            raise ValueError(
-                f"{where} must be (mean, sem) or a dict with 'mean' and 'sem'; got keys {list(value)}"
-            )
-        mean, sem = value["mean"], value.get("sem", 0.0)
-    elif isinstance(value, (tuple, list)) and len(value) == 2:
-        mean, sem = value
-    else:
-        raise ValueError(f"{where} must be (mean, sem) or a dict with 'mean' and 'sem'; got {value!r}")
-    mean = float("nan") if mean is None else float(mean)
-    sem = 0.0 if sem is None or not math.isfinite(float(sem)) else float(sem)
-    return mean, sem
-
-
-def plot_comparison(
-    results: Mapping[str, Mapping[str, Any]],
-    path: str | Path,
-    metrics: Sequence[str] = ("nbt", "auc", "fwt"),
-    title: str | None = None,
-) -> Path:
-    """Bar chart comparing methods on several metrics, with SEM error bars (one panel per metric).
-
-    ``results`` maps a method name to ``{metric: (mean, sem)}``; the ``{metric: {"mean", "sem", "n"}}``
-    output of :func:`~lerobot_anchors.eval.metrics.summarize_runs` is accepted too. A method missing a
-    metric gets no bar in that panel.
-    """
-    if not results:
-        raise ValueError("`results` is empty; pass {method_name: {metric: (mean, sem)}}")
-    if isinstance(metrics, str) or not metrics:
-        raise ValueError(f"`metrics` must be a non-empty sequence of metric names; got {metrics!r}")
-    methods = list(results)
-    for m in metrics:
-        if not any(m in results[name] for name in methods):
-            raise ValueError(
-                f"metric {m!r} is in no method's results; available: {sorted({k for r in results.values() for k in r})}"
-            )
-    fig = _new_figure(max(4.0, 1.2 + 0.55 * len(methods)) * len(metrics), 3.8)
-    axes = fig.subplots(1, len(metrics), squeeze=False)[0]
-    colors = _task_cmap(len(methods))
-    arrows = {"nbt": "\u2193", "auc": "\u2191", "fwt": "\u2191", "task_conflict_nbt": "\u2193"}
-    x = np.arange(len(methods))
-    for ax, metric in zip(axes, metrics):
-        means, sems = [], []
-        for name in methods:
-            if metric in results[name]:
-                mean, sem = _mean_sem_of(results[name][metric], f"results[{name!r}][{metric!r}]")
-            else:
-                mean, sem = float("nan"), 0.0
-            means.append(mean)
-            sems.append(sem)
-        ax.bar(x, means, yerr=sems, capsize=3, color=[colors(k % colors.N) for k in range(len(methods))])
-        for k, (mean, sem) in enumerate(zip(means, sems)):
-            if math.isfinite(mean):
-                ax.text(k, mean + sem, f"{mean:.2f}", ha="center", va="bottom", fontsize=7)
-        ax.axhline(0.0, color="black", lw=0.6)
-        ax.set_xticks(x, [_short(name, 16) for name in methods], rotation=30, ha="right", fontsize=8)
-        ax.set_title(f"{metric.upper()} {arrows.get(metric, '')}".strip())
-        ax.grid(axis="y", alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    return _save(fig, path)
-
-
-def plot_sweep(
-    x: Sequence[float],
-    series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
-    path: str | Path,
-    xlabel: str,
-    ylabel: str,
-    *,
-    logx: bool | None = None,
-    title: str | None = None,
-) -> Path:
-    """Line plot of ``mean +/- SEM`` per method over a swept value (e.g. buffer size, paper Figure 7).
-
-    ``logx=None`` switches to a log x axis when positive ``x`` spans more than a decade (0.5 % to 100 %).
-    """
-    xs = np.asarray(x, dtype=np.float64)
-    if xs.ndim != 1 or xs.size == 0 or not np.isfinite(xs).all():
-        raise ValueError(f"`x` must be a non-empty 1-D sequence of finite numbers; got shape {xs.shape}")
-    if not series:
-        raise ValueError("`series` is empty; pass {method_name: (means, sems)}")
-    fig = _new_figure(5.5, 3.8)
-    ax = fig.add_subplot()
-    for name, value in series.items():
-        if not isinstance(value, (tuple, list)) or len(value) != 2:
-            raise ValueError(f"`series[{name!r}]` must be a (means, sems) pair of sequences")
-        means = np.asarray([np.nan if v is None else v for v in value[0]], dtype=np.float64)
-        sems = np.asarray([0.0 if v is None else v for v in value[1]], dtype=np.float64)
-        if means.shape != xs.shape or sems.shape != xs.shape:
-            raise ValueError(
-                f"`series[{name!r}]` means/sems must have one value per x ({xs.size}); got {means.shape} "
-                f"and {sems.shape}"
-            )
-        sems = np.nan_to_num(sems, nan=0.0)
-        (line,) = ax.plot(xs, means, marker="o", ms=4, label=name)
-        ax.fill_between(xs, means - sems, means + sems, color=line.get_color(), alpha=0.2, lw=0)
-    if logx is None:
-        logx = bool((xs > 0).all() and xs.max() / xs.min() > 10.0)
-    if logx:
-        if (xs <= 0).any():
-            raise ValueError("`logx=True` needs all x > 0")
-        ax.set_xscale("log")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel(ylabel)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    if title:
-        ax.set_title(title)
-    return _save(fig, path)
-
-
 def plot_step2_diagnostics(
     path: str | Path,
     *,
@@ -507,7 +393,9 @@ def plot_step2_diagnostics(
             ax.hist(d[np.asarray(overlap_idx, dtype=np.int64)], bins=edges, color="#4c72b0", alpha=0.8,
                     label=f"overlap set (n={n_overlap})")  # fmt: skip
         if ho is not None and ho.size:
-            ax.hist(ho, bins=edges, histtype="step", color="#55a868", lw=1.5, label=f"held-out old (n={ho.size})")
+            ax.hist(
+                ho, bins=edges, histtype="step", color="#55a868", lw=1.5, label=f"held-out old (n={ho.size})"
+            )
         if threshold is not None and np.isfinite(threshold):
             name = r"$\mu + 2\sigma$" if rule == "heldout" else "top-share cut-off"
             ax.axvline(float(threshold), color="#c44e52", ls="--", lw=1.2, label=f"{name} = {threshold:.3g}")

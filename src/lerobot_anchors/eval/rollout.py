@@ -41,14 +41,14 @@ def prepare_env_type(env_cfg) -> None:
 
     ``metaworld``: MetaWorld 3.0.0's mocap weld no longer fits MuJoCo >= 3.17's ``eq_data`` rows, and every
     env constructor then raises "could not broadcast input array from shape (11,) into shape (12,)";
-    :func:`lerobot_anchors.compat.patch_metaworld_mocap_welds` (also used by our own Meta-World suite)
-    writes MetaWorld's own weld. Envs are stepped in this process (``use_async_envs=False``), so the patch
-    reaches them. Other types need nothing.
+    :func:`lerobot_anchors.envs.sim_fixes.patch_metaworld_mocap_welds` (also used by our own Meta-World
+    suite) writes MetaWorld's own weld. Envs are stepped in this process (``use_async_envs=False``), so the
+    patch reaches them. Other types need nothing.
     """
     if getattr(env_cfg, "type", None) == "metaworld":
-        from lerobot_anchors import compat
+        from lerobot_anchors.envs.sim_fixes import patch_metaworld_mocap_welds
 
-        compat.patch_metaworld_mocap_welds()
+        patch_metaworld_mocap_welds()
 
 
 def _call_task_description(vec_env) -> str:

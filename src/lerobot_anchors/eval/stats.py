@@ -50,7 +50,7 @@ from typing import Any
 
 import numpy as np
 
-from lerobot_anchors.eval.metrics import top_conflict_pairs
+from lerobot_anchors.eval.metrics import mean_sem, top_conflict_pairs
 
 logger = logging.getLogger(__name__)
 
@@ -175,10 +175,9 @@ def _check_level(level: float) -> float:
 # SEMs
 # --------------------------------------------------------------------------------------------------------
 def _mean_sem(arr: np.ndarray, kind: str) -> Estimate:
-    if arr.size == 0:
-        return Estimate(float("nan"), float("nan"), 0, kind)
-    sem = float(arr.std(ddof=1) / math.sqrt(arr.size)) if arr.size > 1 else float("nan")
-    return Estimate(float(arr.mean()), sem, int(arr.size), kind)
+    """:func:`~lerobot_anchors.eval.metrics.mean_sem` (NaN SEM for one point) as an :class:`Estimate`."""
+    mean, sem = mean_sem(arr)
+    return Estimate(mean, sem, int(arr.size), kind)
 
 
 def per_task_sem(per_run_task_values: Sequence[Sequence[float | None]]) -> Estimate:
@@ -291,6 +290,9 @@ def _flip_intervals(d: np.ndarray, masks: Sequence[tuple[np.ndarray, np.ndarray]
 
 
 def _prepare_signflip(values, n_perm, seed, exact_max_n):
+    """The finite values, each sign vector's closed-form interval of ``delta`` and the method's name: the
+    set-up the p-value and the interval share (``exact_max_n`` None = :data:`EXACT_PERMUTATION_MAX_N`)."""
+    exact_max_n = EXACT_PERMUTATION_MAX_N if exact_max_n is None else int(exact_max_n)
     arr = _finite(values)
     n = int(arr.size)
     masks, total, exact = _sign_masks(n, n_perm, seed, exact_max_n)
@@ -313,7 +315,6 @@ def signflip_p_value(
     else over ``n_perm`` seeded draws that include the observed assignment. NaN/None values are dropped;
     NaN when nothing is left. The smallest attainable value is ``2 / 2**n`` (exact): 0.25 at ``n = 3``.
     """
-    exact_max_n = EXACT_PERMUTATION_MAX_N if exact_max_n is None else int(exact_max_n)
     arr, lows, highs, total, _ = _prepare_signflip(values, n_perm, seed, exact_max_n)
     if arr.size == 0:
         return float("nan")
@@ -350,7 +351,6 @@ def permutation_mean_interval(
     95 %) no shift can be rejected and the interval is (-inf, inf), which is the honest answer.
     """
     level = _check_level(level)
-    exact_max_n = EXACT_PERMUTATION_MAX_N if exact_max_n is None else int(exact_max_n)
     arr, lows, highs, total, method = _prepare_signflip(values, n_perm, seed, exact_max_n)
     n = int(arr.size)
     if n == 0:

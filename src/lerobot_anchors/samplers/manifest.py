@@ -12,26 +12,19 @@ import json
 import math
 import os
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from lerobot_anchors.errors import RunStateError, UsageError
+from lerobot_anchors.reasons import SELECTABLE_REASONS
+from lerobot_anchors.reasons import Reason as Reason  # re-exported: the strategies label frames with it
 from lerobot_anchors.samplers.budget import Budget
 from lerobot_anchors.utils import atomic_write_json
 
-
-class Reason(StrEnum):
-    """Why a frame is in a buffer (one label per strategy family; export codes them as integers)."""
-
-    ANCHOR = "anchor"  # a mined Memory Anchor
-    RANDOM = "random"  # drawn uniformly (RandER, the fill of AnchorER)
-    EPISODE = "episode"  # part of a whole stored episode (FixedER)
-    GSS = "gss"  # kept by GSS for gradient diversity
-
-
-REASONS: frozenset[str] = frozenset(r.value for r in Reason)
+# The reasons a manifest frame can carry.
+REASONS: frozenset[str] = SELECTABLE_REASONS
 MANIFEST_VERSION = 1
 
 
@@ -138,12 +131,38 @@ class BufferManifest:
         return atomic_write_json(path, self.to_dict(), indent=None)
 
     @classmethod
-    def load(cls, path: str | os.PathLike[str]) -> BufferManifest:
+    def load(cls, path: str | os.PathLike[str], *, flag: str | None = None) -> BufferManifest:
+        """The manifest saved at ``path``; the one reader of a manifest file, so every caller's error names it.
+
+        Without ``flag`` the file is a run's own (the trainer reading back a boundary): a corrupt or
+        unreadable one is a :class:`~lerobot_anchors.errors.RunStateError` (exit 1) saying how the run
+        rebuilds it. With ``flag`` (the CLI option the user passed the file with, e.g. ``--manifest``) it is
+        a :class:`~lerobot_anchors.errors.UsageError` (exit 2) that starts with that flag.
+
+        Raises:
+            FileNotFoundError: ``path`` is not a file.
+            RunStateError | UsageError: the file cannot be read or is not a valid manifest.
+        """
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"buffer manifest {path} does not exist.")
-        with open(path) as f:
-            return cls.from_dict(json.load(f))
+        try:
+            with open(path) as f:
+                return cls.from_dict(json.load(f))
+        except (KeyError, ValueError, TypeError) as exc:  # bad JSON, a missing key, inconsistent arrays
+            if flag is None:
+                raise RunStateError(
+                    f"{path} is corrupt ({type(exc).__name__}: {exc}); delete it and resume with --resume=true "
+                    "(the boundary is mined again, deterministically)."
+                ) from None
+            raise UsageError(
+                f"{flag}: {path} is not a valid buffer manifest ({type(exc).__name__}: {exc}); restore it from "
+                "the run or rebuild it by resuming the run."
+            ) from exc
+        except OSError as exc:
+            if flag is None:
+                raise RunStateError(f"cannot read {path}: {exc.strerror or exc}.") from exc
+            raise UsageError(f"{flag}: cannot read {path}: {exc.strerror or exc}.") from exc
 
     def equals(self, other: BufferManifest) -> bool:
         """Same frames in the same order, same reasons, scores (NaN == NaN) and provenance."""

@@ -36,16 +36,12 @@ def manifest_path(ctx: RunContext, n: int):
 
 
 def load_manifest(ctx: RunContext, n: int) -> BufferManifest | None:
+    """Boundary ``n``'s saved manifest, or None when it was not built yet; a corrupt one is a
+    :class:`~lerobot_anchors.errors.RunStateError` naming the file (``BufferManifest.load``)."""
     path = manifest_path(ctx, n)
     if not path.exists():
         return None
-    try:
-        return BufferManifest.load(path)
-    except (ValueError, KeyError, TypeError) as exc:
-        raise RunStateError(
-            f"{path} is corrupt ({type(exc).__name__}: {exc}); delete it and resume with --resume=true "
-            "(the boundary is mined again, deterministically)."
-        ) from None
+    return BufferManifest.load(path)
 
 
 def build_buffer(ctx: RunContext, n: int, previous: BufferManifest | None):
@@ -138,7 +134,8 @@ def record_rank_digest(ctx: RunContext, n: int, manifest) -> None:
 
 def _source_offsets(ctx: RunContext, loaded) -> list[int]:
     """Where each of the buffer's source datasets starts in this run's global index space."""
-    by_repo = {s.repo_id: s.frame_offset for s in ctx.sources}
+    starts = ctx.global_frames.frame_offsets
+    by_repo = {s.repo_id: int(starts[p]) for p, s in enumerate(ctx.sources)}
     offsets = []
     for src in loaded.provenance.get("sources", []):
         if src.get("repo_id") not in by_repo:
@@ -271,7 +268,7 @@ def push_buffer(ctx: RunContext, n: int, manifest) -> None:
             ctx.lerobot_datasets,
             manifest=manifest,
             delta_timestamps=resolve_delta_timestamps(ctx.cfg.policy, ctx.sources[0].meta),
-            offsets=[s.frame_offset for s in ctx.sources],
+            offsets=ctx.global_frames.frame_offsets.tolist(),
             repo_id=repo_id,
             root=root,
             provenance=provenance(ctx, n),

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from lerobot_anchors.data.tasks import GlobalFrames
+from lerobot_anchors.errors import ContinualConfigError, RunError
 from lerobot_anchors.samplers.strategies.base import PolicyTools, ReplayStrategy
 from lerobot_anchors.train.sources import Source, TaskFrames, build_task_frames, load_sources, resolve_tasks
 from lerobot_anchors.utils import slugify
@@ -81,7 +82,9 @@ class RunContext:
     def unwrapped(self):
         from lerobot_anchors.train.peft import base_policy
 
-        return base_policy(self.accelerator.unwrap_model(self.policy))  # --peft.*: the policy in the PeftModel
+        return base_policy(
+            self.accelerator.unwrap_model(self.policy)
+        )  # --peft.*: the policy in the PeftModel
 
     def task_dir(self, n: int) -> Path:
         return self.cdir / "tasks" / f"{n:02d}_{slugify(self.order[n])}"
@@ -127,7 +130,9 @@ class RunContext:
         selects = bool(getattr(plan, "selects", False))
         if not self.cc.in_memory and self.cfg.num_workers > 0 and not selects:
             if self.prefetcher is None:
-                self.prefetcher = BatchPrefetcher(self.data, self.cfg, self.image_transforms, self.camera_keys)
+                self.prefetcher = BatchPrefetcher(
+                    self.data, self.cfg, self.image_transforms, self.camera_keys
+                )
             world, rank = self.accelerator.num_processes, self.accelerator.process_index
             mine = [b for i, b in enumerate(batches) if i % world == rank]
             self.prefetcher.start(mine, seed=self.seed * 1000 + task_index)
@@ -169,7 +174,9 @@ def build_context(cfg, accelerator=None) -> RunContext:
     """Read the metadata, check tasks against data and env, build datasets and the policy.
 
     ``cfg`` must already be resolved (:func:`lerobot_anchors.train.entry.prepare_config`). Metadata
-    checks come first, so a wrong task or env fails before any frame or weight is loaded.
+    checks come first, so a wrong task or env fails before any frame or weight is loaded. The Python API
+    (:class:`lerobot_anchors.api.ContinualReplay`) runs the same two stages, :func:`new_context` and
+    :func:`load_data`, with its own sources, a one-process accelerator and the user's policy.
     """
     from lerobot.policies import make_policy, make_pre_post_processors
     from lerobot.utils.random_utils import set_seed
@@ -177,7 +184,6 @@ def build_context(cfg, accelerator=None) -> RunContext:
 
     from lerobot_anchors import compat
 
-    cc = cfg.continual
     sources, global_frames = load_sources(cfg)
     from lerobot_anchors.stock_fields import check_stock_fields
 
@@ -186,6 +192,50 @@ def build_context(cfg, accelerator=None) -> RunContext:
     accelerator = accelerator or compat.make_accelerator(cfg)
     init_logging(accelerator=accelerator)
     is_main = accelerator.is_main_process
+    ctx = new_context(
+        cfg,
+        sources,
+        global_frames,
+        order,
+        where,
+        accelerator,
+        # Bars on an interactive terminal only: in log files (studies) they drown the log lines.
+        show_progress=is_main and sys.stderr.isatty() and os.environ.get("TQDM_DISABLE") != "1",
+    )
+    stats = load_data(ctx)
+    set_seed(ctx.seed, accelerator=accelerator)  # the initial weights, as in lerobot-train
+    policy = make_policy(cfg=cfg.policy, ds_meta=sources[0].meta, rename_map=cfg.rename_map)
+    from lerobot_anchors.train.peft import wrap_policy
+
+    policy = wrap_policy(cfg, policy)  # --peft.*: LoRA, as stock lerobot-train wraps it
+    ctx.preprocessor, ctx.postprocessor = make_pre_post_processors(policy_cfg=cfg.policy, dataset_stats=stats)
+    accelerator.wait_for_everyone()
+    ctx.policy = accelerator.prepare(policy)
+    check_mining_memory(ctx)
+    if is_main:
+        ctx.tracker = compat.make_experiment_logger(cfg)
+    return ctx
+
+
+def new_context(
+    cfg,
+    sources: list[Source],
+    global_frames: GlobalFrames,
+    order: list[str],
+    where: dict[str, int],
+    accelerator: Any,
+    *,
+    show_progress: bool,
+) -> RunContext:
+    """The run's :class:`RunContext` before its data and policy: each task's frames, the training length,
+    and every check that needs the task frames (:func:`~lerobot_anchors.train.preflight.preflight`).
+
+    The one place a ``RunContext`` is made, for the CLI (:func:`build_context`) and the Python API alike,
+    so both split tasks, seed and check boundaries the same way. ``order`` and ``where`` are
+    :func:`~lerobot_anchors.train.sources.resolve_tasks`' result (resolved by the caller first, so a wrong
+    task fails before an accelerator is made).
+    """
+    cc = cfg.continual
     drop_last = getattr(cfg.policy, "drop_n_last_frames", 0) or 0
     frames = build_task_frames(
         order, where, sources, cc.heldout_episodes, drop_last, episodes=cfg.dataset.episodes
@@ -204,42 +254,43 @@ def build_context(cfg, accelerator=None) -> RunContext:
         seed=cfg.seed if cfg.seed is not None else 0,
         out=Path(cfg.output_dir),
         accelerator=accelerator,
-        # Bars on an interactive terminal only: in log files (studies) they drown the log lines.
-        show_progress=is_main and sys.stderr.isatty() and os.environ.get("TQDM_DISABLE") != "1",
+        show_progress=show_progress,
     )
     from lerobot_anchors.train.preflight import preflight
 
     preflight(ctx)  # budgets at every boundary, flags that would have no effect, env tasks (ctx.env_tasks)
+    return ctx
+
+
+def load_data(ctx: RunContext) -> Any:
+    """Open the run's data into ``ctx`` (``--continual.buffer.source`` planned first, then
+    :func:`~lerobot_anchors.data.loading.build_training_data`: the datasets, the in-memory windows and
+    video cache, the image transforms) and return the dataset statistics a new preprocessor is made from."""
+    cfg, cc = ctx.cfg, ctx.cc
     if cc.buffer.source:
         from lerobot_anchors.data.buffer_source import plan_replay
         from lerobot_anchors.data.export import load_buffer
 
-        ctx.buffer_source = load_buffer(cc.buffer.source)
+        flag = f"--continual.buffer.source={cc.buffer.source}"
+        try:
+            ctx.buffer_source = load_buffer(cc.buffer.source)
+        except FileNotFoundError as e:  # not on this machine with the hub offline, or the download failed
+            raise RunError(f"{flag}: {e}") from e
+        except ValueError as e:  # a dataset that is not a buffer, or a newer provenance version
+            raise ContinualConfigError(f"{flag}: {e}") from e
         # frames or provenance (a resumed run keeps its own); frames: features checked, metadata only
-        ctx.buffer_replay = plan_replay(cfg, sources, ctx.buffer_source, cdir=ctx.cdir)
+        ctx.buffer_replay = plan_replay(cfg, ctx.sources, ctx.buffer_source, cdir=ctx.cdir)
 
-    meta0 = sources[0].meta
     from lerobot_anchors.data.loading import build_training_data
 
     td = build_training_data(
-        cfg, sources, frames, out_dir=ctx.out, progress=ctx.show_progress, buffer=ctx.buffer_replay
+        cfg, ctx.sources, ctx.frames, out_dir=ctx.out, progress=ctx.show_progress, buffer=ctx.buffer_replay
     )
-    ctx.lerobot_datasets, ctx.data, stats = td.lerobot_datasets, td.data, td.stats
+    ctx.lerobot_datasets, ctx.data = td.lerobot_datasets, td.data
     if ctx.buffer_replay is not None:
         check_buffer_replay(ctx)  # a frames-mode buffer's batches look like the run's, before any training
     ctx.image_transforms, ctx.camera_keys, ctx.data_setup_s = td.image_transforms, td.camera_keys, td.setup_s
-    set_seed(ctx.seed, accelerator=accelerator)  # the initial weights, as in lerobot-train
-    policy = make_policy(cfg=cfg.policy, ds_meta=meta0, rename_map=cfg.rename_map)
-    from lerobot_anchors.train.peft import wrap_policy
-
-    policy = wrap_policy(cfg, policy)  # --peft.*: LoRA, as stock lerobot-train wraps it
-    ctx.preprocessor, ctx.postprocessor = make_pre_post_processors(policy_cfg=cfg.policy, dataset_stats=stats)
-    accelerator.wait_for_everyone()
-    ctx.policy = accelerator.prepare(policy)
-    check_mining_memory(ctx)
-    if is_main:
-        ctx.tracker = compat.make_experiment_logger(cfg)
-    return ctx
+    return td.stats
 
 
 def check_buffer_replay(ctx: RunContext) -> None:

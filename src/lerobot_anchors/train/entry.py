@@ -143,41 +143,14 @@ def check_policy_for_strategy(cfg) -> None:
 PROG = "lerobot-continual-train"
 
 
-def exit_code_and_message(exc: BaseException) -> tuple[int, str]:
-    """The CLI contract (docs/reliability.md): 2 for flags and data refused before work, 1 for a run that
-    failed, 128 + signal for a stop at a safe point."""
-    from lerobot_anchors.cli.errors import describe, one_line
-    from lerobot_anchors.errors import NonFiniteError, RunStateError
-    from lerobot_anchors.train.state import StopRequested
-
-    if isinstance(exc, StopRequested):
-        return 128 + exc.signum, f"stopped at a safe point ({exc.where}); continue with the same command and --resume=true."
-    if isinstance(exc, RunStateError | NonFiniteError):
-        return 1, one_line(str(exc))
-    from lerobot_anchors.anchors.memory import MiningMemoryError
-
-    if isinstance(exc, MiningMemoryError):  # its message names the flag that bounds the latents
-        return 2, one_line(str(exc))
-    return describe(exc)
-
-
 @parser.wrap()
 def continual_train(cfg: ContinualTrainPipelineConfig, accelerator=None):
-    from lerobot_anchors.cli.errors import debug_requested, redact
+    """The run under the package's one error contract (:func:`lerobot_anchors.exits.exit_contract`): 2 for
+    flags and data refused before work, 1 for a run that failed, 128 + signal for a stop at a safe point;
+    one line on stderr, the traceback with ``--debug`` (taken out of ``sys.argv`` before LeRobot parses it)."""
+    from lerobot_anchors.exits import exit_contract
     from lerobot_anchors.train.loop import run_continual
 
-    try:
+    with exit_contract(PROG):
         resuming = prepare_config(cfg)
         return run_continual(cfg, accelerator=accelerator, resuming=resuming)
-    except BaseException as e:  # noqa: BLE001 - one line and an exit code, never a traceback for a user's mistake
-        if isinstance(e, SystemExit) or debug_requested([]):
-            raise
-        code, message = exit_code_and_message(e)
-        if code == 1 and not isinstance(e, RuntimeError):
-            import logging
-            import traceback
-
-            logging.getLogger(__name__).debug("".join(traceback.format_exception(e)))
-        kind = "error" if code == 2 else "failed" if code == 1 else "stopped"
-        print(f"{PROG}: {kind}: {redact(message)}", file=sys.stderr)
-        sys.exit(code)

@@ -34,8 +34,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from lerobot_anchors.cli.errors import CLIRuntimeError
-from lerobot_anchors.errors import ContinualConfigError
+from lerobot_anchors.errors import ContinualConfigError, RunError
 from lerobot_anchors.utils import atomic_write_json, read_json
 
 logger = logging.getLogger(__name__)
@@ -45,7 +44,7 @@ _TEXT_SUFFIXES = {".json", ".md", ".yaml", ".yml", ".txt"}
 UPLOAD_PATTERNS = ["*.safetensors", "*.json", "*.yaml", "*.md"]  # what stock's policy publish uploads
 
 
-class HubPushError(CLIRuntimeError):
+class HubPushError(RunError):
     """A Hub push failed or was refused; the local checkpoint is kept and ``--resume=true`` retries."""
 
 

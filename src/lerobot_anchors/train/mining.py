@@ -102,11 +102,10 @@ def episode_positions(global_frames, indices) -> np.ndarray:
     if not len(idx):
         return out
     pos, ep, frame = global_frames.locate(idx)
-    offsets = global_frames.index.offsets
     for p in np.unique(pos):
         sel = pos == p
         starts = global_frames.episode_starts[int(p)]
-        ends = np.append(starts[1:], offsets[int(p) + 1] - offsets[int(p)])
+        ends = np.append(starts[1:], global_frames.index.sizes[int(p)])
         length = ends[ep[sel]] - starts[ep[sel]]
         out[sel] = frame[sel] / np.maximum(length - 1, 1)
     return out

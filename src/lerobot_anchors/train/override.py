@@ -68,7 +68,7 @@ def install_train_override(argv: list[str] | None = None) -> bool:
     targets = _running_train_modules()
     if not targets or not wants_continual(argv):
         return False
-    from lerobot_anchors.cli.errors import take_debug_flag
+    from lerobot_anchors.exits import take_debug_flag
     from lerobot_anchors.train.entry import continual_train
 
     take_debug_flag()

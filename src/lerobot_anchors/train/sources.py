@@ -40,11 +40,21 @@ class TaskFrames:
     num_episodes: int
 
 
-def _parse_source(entry: str) -> tuple[str, Path | None]:
-    if "@" in entry:
-        repo_id, root = entry.split("@", 1)
-        return repo_id, Path(root)
-    return entry, None
+def parse_repo_at_root(spec: str, *, flag: str) -> tuple[str, Path | None]:
+    """``"repo_id"`` or ``"repo_id@root"`` (split at the first ``@``) as ``(repo_id, root or None)``.
+
+    The one reader of this form (``--continual.datasets``, the buffer CLI's ``--datasets``, the Python
+    API's dataset entries), so every place accepts and refuses the same strings. ``flag`` names where the
+    entry came from in the error: an empty repo id or an empty root after ``@`` is refused rather than
+    read as the hub (an empty root) or as the current folder.
+    """
+    repo_id, at, root = str(spec).partition("@")
+    if not repo_id or (at and not root):
+        raise ContinualConfigError(
+            f"{flag} entry {spec!r} has an empty {'repo id' if not repo_id else 'root'}; use 'repo_id' or "
+            "'repo_id@root', e.g. local/my_robot@data/my_robot."
+        )
+    return repo_id, Path(root) if root else None
 
 
 def load_sources(cfg) -> tuple[list[Source], GlobalFrames]:
@@ -54,15 +64,20 @@ def load_sources(cfg) -> tuple[list[Source], GlobalFrames]:
     from lerobot_anchors.data.tasks import check_same_features
 
     entries = [(cfg.dataset.repo_id, Path(cfg.dataset.root) if cfg.dataset.root else None)]
-    entries += [_parse_source(e) for e in cfg.continual.datasets]
+    entries += [parse_repo_at_root(e, flag="--continual.datasets") for e in cfg.continual.datasets]
     metas = []
-    for repo_id, root in entries:
+    for pos, (repo_id, root) in enumerate(entries):
         try:
             metas.append(LeRobotDatasetMetadata(repo_id, root=root, revision=cfg.dataset.revision))
         except Exception as e:  # noqa: BLE001 - re-raised with the flag to fix
+            given = (
+                f"--dataset.repo_id={repo_id}" + (f" --dataset.root={root}" if root else "")
+                if pos == 0
+                else f"the --continual.datasets entry {cfg.continual.datasets[pos - 1]!r}"
+            )
             raise ContinualConfigError(
-                f"Could not read dataset '{repo_id}' (root={root}): {e}. Check --dataset.repo_id/--dataset.root "
-                "or the --continual.datasets entries (repo_id@root)."
+                f"Could not read dataset '{repo_id}' (root={root}), given by {given}: {e}. Check "
+                "--dataset.repo_id/--dataset.root or the --continual.datasets entries (repo_id@root)."
             ) from e
     frames = GlobalFrames.from_metas(metas)
     sources = [
@@ -124,7 +139,8 @@ def build_task_frames(
         try:
             split = split_by_task(s.meta, mine, heldout, episodes=episodes if pos == 0 else None)
         except (ValueError, TypeError) as e:
-            raise DataError(f"dataset '{s.repo_id}': {e}") from None
+            flag = "--dataset.repo_id" if pos == 0 else "--continual.datasets"
+            raise DataError(f"dataset '{s.repo_id}' ({flag}): {e}") from None
         ep_from = np.asarray(s.meta.episodes["dataset_from_index"], dtype=np.int64)
         ep_to = np.asarray(s.meta.episodes["dataset_to_index"], dtype=np.int64)
         for t in mine:

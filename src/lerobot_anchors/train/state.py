@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lerobot_anchors.errors import ContinualConfigError, RunStateError
+from lerobot_anchors.errors import ContinualConfigError, Interrupted, RunStateError
 from lerobot_anchors.utils import atomic_write_json, read_json
 
 logger = logging.getLogger(__name__)
@@ -324,13 +324,16 @@ def checkpoint_state(n: int, task: str, step_in_task: int, steps_per_task: int, 
 # ----------------------------------------------------------------------------------------------------
 
 
-class StopRequested(KeyboardInterrupt):
+class StopRequested(Interrupted):
     """SIGTERM / SIGINT reached a safe point: a checkpoint was written; ``--resume=true`` continues."""
 
     def __init__(self, signum: int, where: str) -> None:
         super().__init__(where)
         self.signum = signum
         self.where = where
+
+    def exit_message(self) -> str:
+        return f"stopped at a safe point ({self.where}); continue with the same command and --resume=true."
 
 
 class SafeStop:

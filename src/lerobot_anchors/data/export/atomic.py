@@ -26,12 +26,14 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from lerobot_anchors.errors import Interrupted
+
 logger = logging.getLogger(__name__)
 
 PARTIAL_MARK = ".partial-"
 
 
-class Terminated(KeyboardInterrupt):
+class Terminated(Interrupted):
     """The process received SIGTERM / SIGHUP while an output folder was being written.
 
     A ``KeyboardInterrupt`` subclass so that ``except Exception`` blocks do not swallow it; the CLIs turn it

@@ -6,7 +6,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from lerobot_anchors.samplers.manifest import REASONS
+from lerobot_anchors.errors import RunError, UsageError
+from lerobot_anchors.reasons import REASON_CODES, REASON_NAMES, SELECTABLE_REASONS
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -22,12 +23,9 @@ CARD_TAGS: tuple[str, ...] = ("lerobot-anchors", "memory-anchors")
 # What push_buffer uploads of an export (the card is pushed separately by LeRobot).
 UPLOAD_PATTERNS: tuple[str, ...] = ("data/*", "meta/*", "videos/*", "README.md")
 
-# Reason codes of ``anchors.reason``. ``context`` marks frames exported only for the delta windows.
-REASON_CODES: dict[str, int] = {"anchor": 0, "random": 1, "episode": 2, "gss": 3, "context": -1}
-REASON_NAMES: dict[int, str] = {v: k for k, v in REASON_CODES.items()}
-# The manifest's reasons are the ones a buffer frame can have (one definition: samplers.manifest).
-SELECTABLE_REASONS: frozenset[str] = frozenset(REASONS)
-assert SELECTABLE_REASONS <= set(REASON_CODES), "every manifest reason needs an anchors.reason code"
+# Reason codes of ``anchors.reason`` (``context`` marks frames exported only for the delta windows) and
+# the reasons a selected frame can have: one table, ``lerobot_anchors.reasons``, re-exported here.
+__all__ = ["REASON_CODES", "REASON_NAMES", "SELECTABLE_REASONS"]
 
 ANCHOR_FEATURES: dict[str, dict[str, Any]] = {
     "anchors.source_index": {"dtype": "int64", "shape": (1,), "names": None},
@@ -45,11 +43,11 @@ ANCHOR_FEATURES: dict[str, dict[str, Any]] = {
 LEROBOT_DEFAULT_KEYS = frozenset({"timestamp", "frame_index", "episode_index", "index", "task_index"})
 
 
-class BufferExportError(ValueError):
+class BufferExportError(UsageError):
     """The buffer cannot be exported as asked; the message names the argument and the fix."""
 
 
-class BufferPushError(RuntimeError):
+class BufferPushError(RunError):
     """``push_to_hub`` failed; the message names the repo, the endpoint and the HTTP error."""
 
 

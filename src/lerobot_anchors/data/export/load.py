@@ -21,6 +21,7 @@ from lerobot_anchors.data.export.common import (
     column,
     http_error_text,
 )
+from lerobot_anchors.data.tasks import offsets_to_global
 
 
 @dataclass
@@ -51,7 +52,11 @@ class LoadedBuffer:
 
     @property
     def export_offsets(self) -> np.ndarray:
-        """Start of each source in the global index space used when the buffer was exported."""
+        """Start of each source in the global index space used when the buffer was exported.
+
+        Recorded by the export (``plan.offsets``), in :class:`~lerobot_anchors.data.tasks.GlobalFrames`'
+        convention: one start per source.
+        """
         return np.asarray([s["offset"] for s in self.provenance["sources"]], dtype=np.int64)
 
     @property
@@ -63,7 +68,7 @@ class LoadedBuffer:
         """Global indices in a trainer's index space: ``offsets[source_dataset] + source_index``.
 
         ``offsets[k]`` is where source ``k`` of ``provenance["sources"]`` starts in the trainer's
-        concatenation (cumulative sizes of the datasets before it).
+        concatenation (cumulative sizes of the datasets before it: ``GlobalFrames.frame_offsets``).
         """
         n_src = int(self.source_dataset.max()) + 1 if len(self) else 0
         if isinstance(offsets, Mapping):
@@ -79,7 +84,7 @@ class LoadedBuffer:
                 f"offsets has no start for source dataset(s) {missing} of this buffer "
                 f"({[s['repo_id'] for s in self.provenance['sources']]}); pass one offset per source."
             )
-        return table[self.source_dataset] + self.source_index
+        return offsets_to_global(table, self.source_dataset, self.source_index)
 
     def to_manifest(self, offsets: Sequence[int] | None = None):
         """Rebuild the :class:`~lerobot_anchors.samplers.manifest.BufferManifest` recorded at export time.

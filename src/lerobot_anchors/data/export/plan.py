@@ -18,6 +18,7 @@ from lerobot_anchors.data.export.common import (
     BufferExportError,
     column,
 )
+from lerobot_anchors.data.tasks import dataset_offsets, offsets_to_local
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -135,7 +136,7 @@ class ExportPlan:
     fps: int
     before: int
     after: int
-    offsets: np.ndarray  # (K,) start of each source in the global index space
+    offsets: np.ndarray  # (K,) start of each source in the global index space (GlobalFrames' convention)
     views: list[SourceView]
     runs: list[Run]
     selected_at: dict[tuple[int, int], int]  # (source, source index) -> position in the manifest
@@ -291,9 +292,9 @@ def plan_export(
     fps = int(sources[0].fps)
     before, after = resolve_context(context_frames, delta_timestamps, fps)
 
-    sizes = [int(ds.meta.total_frames) for ds in sources]
+    sizes = np.asarray([int(ds.meta.total_frames) for ds in sources], dtype=np.int64)
     if offsets is None:
-        offsets_arr = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        offsets_arr = dataset_offsets(sizes)  # the trainer's own index space (GlobalFrames.frame_offsets)
     else:
         offsets_arr = np.asarray(offsets, dtype=np.int64).reshape(-1)
         if len(offsets_arr) != len(sources) or np.any(np.diff(offsets_arr) < 0) or offsets_arr[0] < 0:
@@ -301,14 +302,13 @@ def plan_export(
                 f"offsets={list(offsets)} must give one non-decreasing start >= 0 per source ({len(sources)})."
             )
     idx = selection.indices
-    ends = offsets_arr + np.asarray(sizes, dtype=np.int64)
-    if idx.min() < 0 or idx.max() >= ends[-1]:
+    end = int(offsets_arr[-1] + sizes[-1])
+    if idx.min() < 0 or idx.max() >= end:
         raise BufferExportError(
             f"indices span [{int(idx.min())}, {int(idx.max())}] but the sources cover global frames "
-            f"[0, {int(ends[-1])}); the indices do not belong to these source datasets."
+            f"[0, {end}); the indices do not belong to these source datasets."
         )
-    src_of = np.searchsorted(ends, idx, side="right")
-    local = idx - offsets_arr[src_of]
+    src_of, local = offsets_to_local(offsets_arr, sizes, idx)
 
     views = [source_view(ds) for ds in sources]
     rows = np.empty(len(idx), dtype=np.int64)
