@@ -645,11 +645,22 @@ def reading(loaded: dict, args: argparse.Namespace, checks: dict) -> list[str]:
     """Two lines: what the numbers say (worded by what they are), and why they are not evidence."""
     nbt = {n: fmt(r["metrics"].get("nbt")) for n, r in loaded.items()}
     buffer = f"a buffer of {budget_label(args)}"
+
+    def kept(name: str) -> str:
+        """What a replay run's NBT says, worded by its sign (a negative NBT is old-task success gained)."""
+        value = loaded[name]["metrics"].get("nbt")
+        if value is None or not math.isfinite(value):
+            return f"NBT {nbt[name]} with {name}"
+        if value < 0:
+            return f"nothing lost with {name} (NBT {nbt[name]}: the old task(s) even gained)"
+        if value == 0:
+            return f"nothing lost with {name} (NBT {nbt[name]})"
+        return f"{nbt[name]} lost with {name}"
+
     if checks["sequential_forgets"]:
         first = (
             f"Reading: without replay the policy forgets its old task(s) (NBT {nbt['sequential']}: success lost "
-            f"once later tasks are trained); with {buffer} it loses {nbt['RandER']} with RandER and "
-            f"{nbt['AnchorER']} with AnchorER."
+            f"once later tasks are trained); with {buffer}: {kept('RandER')}, {kept('AnchorER')}."
         )
     else:
         first = (

@@ -22,7 +22,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-# The kNN search defaults live with the search (the miner knows nothing of this config); the flags take them.
+# The miner's and the kNN search's defaults live with them (the miner knows nothing of this config); the
+# flags take them.
 from lerobot_anchors.anchors.index import (
     DEFAULT_INDEX,
     DEFAULT_PROBE_SIZE,
@@ -30,6 +31,7 @@ from lerobot_anchors.anchors.index import (
     DEFAULT_RECALL_TARGET,
     INDEX_CHOICES,
 )
+from lerobot_anchors.anchors.miner import DEFAULT_K, DEFAULT_REFERENCE_SIZE, DEFAULT_TOP_SHARE
 from lerobot_anchors.checks import check_choice, check_int, check_share
 from lerobot_anchors.errors import ContinualConfigError
 from lerobot_anchors.samplers.budget import BUDGET_UNITS, Budget
@@ -111,7 +113,7 @@ class MinerConfig:
     # paper's default); ``top_share``: the top ``disagreement_top_share`` of overlap frames (the paper's
     # VLA setting). Unset: the policy's default (heldout for diffusion, top_share for pi0/pi05/smolvla).
     disagreement_threshold: str | None = None
-    disagreement_top_share: float = 0.1
+    disagreement_top_share: float = DEFAULT_TOP_SHARE
     # Step 2 compares the denoised and the label action chunk over this many steps from the current
     # frame's action (0 = the whole chunk, the paper's ||a_hat - a||). Why: when episodes are short compared
     # with the chunk (fetch_goals' ~22 frames vs horizon 16), every frame's full chunk reaches into the
@@ -120,9 +122,9 @@ class MinerConfig:
     # the top_share selection, not the mu + 2 sigma one). Held-out and new frames use the same window.
     disagreement_steps: int = 0
     # k of the median-kNN score of step 3.
-    k: int = 10
+    k: int = DEFAULT_K
     # Old latents used for step-1 quantiles; above this, a seeded reference subsample is used.
-    reference_size: int = 20_000
+    reference_size: int = DEFAULT_REFERENCE_SIZE
     # Cap on the new-task frames probed for action disagreement (the costly part); 0 = all frames.
     max_frames: int = 0
     # Batch size for latent encoding and the denoise probe.

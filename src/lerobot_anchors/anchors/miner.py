@@ -45,6 +45,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from lerobot_anchors.anchors.index import (
+    DEFAULT_INDEX,
     DEFAULT_PROBE_SIZE,
     DEFAULT_RECALL_RTOL,
     DEFAULT_RECALL_TARGET,
@@ -64,6 +65,12 @@ from lerobot_anchors.anchors.index import search as knn_search
 from lerobot_anchors.anchors.memory import check_memory_limit
 
 logger = logging.getLogger(__name__)
+
+# The miner's own defaults (the paper's settings), which ``config.MinerConfig``'s flags take: one place.
+DEFAULT_K = 10  # neighbours of step 3's median-kNN score
+DEFAULT_REFERENCE_SIZE = 20_000  # old latents for step 1's quantiles before a seeded subsample is used
+DEFAULT_TOP_SHARE = 0.1  # step 2's ``top_share`` rule: the share of overlap frames kept
+
 # faiss logs every SIMD variant it fails to load at INFO; only the one it loads matters.
 logging.getLogger("faiss.loader").setLevel(logging.WARNING)
 
@@ -353,7 +360,7 @@ class SearchOptions:
     """How the kNN searches of steps 1 and 3 are made. The field names are the keywords of
     :func:`lerobot_anchors.anchors.index.search`, so ``search(..., **options.kwargs())`` passes them all."""
 
-    index: str = "auto"
+    index: str = DEFAULT_INDEX
     recall_target: float = DEFAULT_RECALL_TARGET
     recall_rtol: float = DEFAULT_RECALL_RTOL
     probe_size: int = DEFAULT_PROBE_SIZE
@@ -876,15 +883,15 @@ def mine_anchors(
     n_anchors: int | None = None,
     anchor_share: float | None = None,
     heldout_disagreement: np.ndarray | None = None,
-    top_share: float = 0.1,
+    top_share: float = DEFAULT_TOP_SHARE,
     skip_disagreement: bool = False,
-    k: int = 10,
+    k: int = DEFAULT_K,
     quantiles: Sequence[float] = (0.0, 0.01, 0.05, 0.10),
-    reference_size: int = 20_000,
+    reference_size: int = DEFAULT_REFERENCE_SIZE,
     batch_size: int = 4096,
     seed: int = 0,
     progress: bool = False,
-    index: str = "auto",
+    index: str = DEFAULT_INDEX,
     recall_target: float = DEFAULT_RECALL_TARGET,
     recall_rtol: float = DEFAULT_RECALL_RTOL,
     probe_size: int = DEFAULT_PROBE_SIZE,

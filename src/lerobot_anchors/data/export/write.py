@@ -11,6 +11,7 @@ import numpy as np
 
 from lerobot_anchors.data.export.common import ANCHOR_FEATURES, REASON_CODES
 from lerobot_anchors.data.export.plan import ExportPlan
+from lerobot_anchors.reasons import Reason
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -86,7 +87,7 @@ def write_plan(
                     frame.update(_video_frames_uint8(decoders[k][row], plan.video_keys))
                 m = plan.selected_at.get((k, src_index))
                 has_score = m is not None and math.isfinite(sel.scores[m])
-                reason = "context" if m is None else str(sel.reasons[m])
+                reason = str(Reason.CONTEXT) if m is None else str(sel.reasons[m])
                 frame.update(
                     {
                         "anchors.source_index": np.array([src_index], dtype=np.int64),
