@@ -69,6 +69,12 @@ def shuffled(items: list, seed: int) -> list:
     return out
 
 
+def pytest_report_collectionfinish(config, start_path, items) -> str | None:
+    """Say the order's seed in the log, so a failure that only a shuffled order shows can be replayed."""
+    seed = config.getoption("shuffle")
+    return None if seed is None else f"tests in a shuffled order: --shuffle={seed} replays it"
+
+
 def pytest_collection_modifyitems(config, items) -> None:
     seed = config.getoption("shuffle")
     if seed is not None:

@@ -25,12 +25,15 @@ import json
 import logging
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from lerobot_anchors.errors import ContinualConfigError
+
+if TYPE_CHECKING:
+    from lerobot_anchors.data.tasks import GlobalFrames
 
 logger = logging.getLogger(__name__)
 
@@ -304,7 +307,9 @@ def write_record(cdir: Path, replay: BufferReplay) -> Path:
     )
 
 
-def plan_replay(cfg, sources: Sequence[Any], loaded: Any, *, cdir: Path) -> BufferReplay:
+def plan_replay(
+    cfg, sources: Sequence[Any], loaded: Any, *, cdir: Path, frames: GlobalFrames
+) -> BufferReplay:
     """Resolve the mode (a resumed run keeps its own) and, in frames mode, check the export's metadata
     against the run's and refuse flags a frames-mode run cannot honour. Cheap: metadata only, before any
     frame is read."""
@@ -333,6 +338,7 @@ def plan_replay(cfg, sources: Sequence[Any], loaded: Any, *, cdir: Path) -> Buff
             f"--continual.miner.independent_concentration=true has no effect with {FLAG} in frames mode: the "
             "replayed frames are not this run's past, so there is no anchor concentration to measure; drop it."
         )
-    replay.offset = int(sum(int(s.meta.total_frames) for s in sources))
-    replay.episode_offset = int(sum(int(s.meta.total_episodes) for s in sources))
+    # the buffer's own frames and episodes are numbered after the sources' (GlobalFrames' one convention)
+    replay.offset = frames.total_frames
+    replay.episode_offset = frames.total_episodes
     return replay

@@ -162,6 +162,17 @@ class GlobalFrames:
         """Where each dataset starts in the global frame index space (one per dataset)."""
         return self.index.offsets
 
+    @property
+    def total_frames(self) -> int:
+        """Where the index space of the datasets ends: the first global frame id after them (e.g. where a
+        replayed buffer's own frames start)."""
+        return int(self.index.total)
+
+    @property
+    def total_episodes(self) -> int:
+        """The first global episode id after the datasets' episodes."""
+        return int(sum(len(s) for s in self.episode_starts))
+
     def locate(self, global_index: int | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(dataset position, episode index within that dataset, frame index within the episode)."""
         g = np.atleast_1d(np.asarray(global_index, dtype=np.int64))

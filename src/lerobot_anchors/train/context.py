@@ -279,7 +279,9 @@ def load_data(ctx: RunContext) -> Any:
         except ValueError as e:  # a dataset that is not a buffer, or a newer provenance version
             raise ContinualConfigError(f"{flag}: {e}") from e
         # frames or provenance (a resumed run keeps its own); frames: features checked, metadata only
-        ctx.buffer_replay = plan_replay(cfg, ctx.sources, ctx.buffer_source, cdir=ctx.cdir)
+        ctx.buffer_replay = plan_replay(
+            cfg, ctx.sources, ctx.buffer_source, cdir=ctx.cdir, frames=ctx.global_frames
+        )
 
     from lerobot_anchors.data.loading import build_training_data
 
