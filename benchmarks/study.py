@@ -743,6 +743,76 @@ def extra_comparisons(study: str, conds: dict) -> list[tuple[str, str]]:
     return out
 
 
+def _origin_counts(task_ids, order_tasks: list[str]) -> dict[str, int]:
+    """How many frames came from each task (``task_ids``: positions in the run's training order)."""
+    out: dict[str, int] = {}
+    for t in task_ids:
+        name = order_tasks[int(t)] if 0 <= int(t) < len(order_tasks) else f"task {int(t)}"
+        out[name] = out.get(name, 0) + 1
+    return out
+
+
+def buffer_composition(manifest: dict, order_tasks: list[str], rander: dict | None = None) -> dict:
+    """What one boundary's buffer held: its size, the anchors by the task they came from (with their mean
+    score), and the RandER frames they displaced by task (``meta.displaced_rander_indices``, looked up in
+    RandER's manifest of the same run key when given). Pure: two manifest dicts in, counts out."""
+    reasons = list(manifest.get("reasons", []))
+    task_ids = list(manifest.get("task_ids", []))
+    scores = list(manifest.get("scores", []))
+    anchor_pos = [i for i, r in enumerate(reasons) if r == "anchor"]
+    anchor_scores = [float(scores[i]) for i in anchor_pos if i < len(scores) and scores[i] is not None]
+    out = {
+        "buffer_frames": len(manifest.get("indices", [])),
+        "anchors": _origin_counts([task_ids[i] for i in anchor_pos if i < len(task_ids)], order_tasks),
+        "anchor_score_mean": (sum(anchor_scores) / len(anchor_scores)) if anchor_scores else None,
+    }
+    displaced = list((manifest.get("meta") or {}).get("displaced_rander_indices") or [])
+    out["displaced"] = len(displaced)
+    if rander is not None and displaced:
+        task_of = dict(zip(rander.get("indices", []), rander.get("task_ids", [])))
+        out["displaced_from"] = _origin_counts([task_of[g] for g in displaced if g in task_of], order_tasks)
+    return out
+
+
+def buffer_why(results: dict, jobs: dict, conds: dict) -> list[dict]:
+    """For every committed AnchorER-family run and its RandER baseline of the same (order, seed): per
+    boundary, which frames were anchors, what they displaced from RandER's buffer, and each old task's
+    forgetting Δ(i, n) = c[i, n-1] - c[i, n] under both (the per-pair evidence the averages hide)."""
+    rows = []
+    for key in sorted(results):
+        name, k, seed = key
+        if jobs[key]["sampler"] not in ("anchor", "anchor_no_disagreement"):
+            continue
+        base = baseline_of(name, conds)
+        bkey = (base, k, seed)
+        if not base or bkey not in results or jobs[bkey]["sampler"] != "random":
+            continue
+        ra, rb = results[key], results[bkey]
+        order_tasks = list(ra["tasks"])
+        for n in range(1, len(order_tasks)):
+            found = sorted((jobs[key]["commit"] / "continual" / "tasks").glob(f"{n:02d}_*/buffer_manifest.json"))
+            found_b = sorted((jobs[bkey]["commit"] / "continual" / "tasks").glob(f"{n:02d}_*/buffer_manifest.json"))
+            if not found:
+                continue
+            try:
+                man = json.loads(found[0].read_text())
+                man_b = json.loads(found_b[0].read_text()) if found_b else None
+            except (OSError, ValueError):
+                continue
+            comp = buffer_composition(man, order_tasks, man_b)
+            pairs = []
+            for i in range(n):
+                da = float(ra["c"][i][n - 1] - ra["c"][i][n])
+                db = float(rb["c"][i][n - 1] - rb["c"][i][n])
+                if da == da and db == db:
+                    pairs.append({"old": order_tasks[i], "delta": da, "delta_baseline": db, "a_minus_b": da - db})
+            rows.append(
+                {"condition": name, "baseline": base, "order": k, "seed": seed, "boundary": n,
+                 "new_task": order_tasks[n], **comp, "pairs": pairs}
+            )
+    return rows
+
+
 def load_committed(jobs: dict) -> dict[tuple[str, int, int], dict]:
     """Every run of the study that has a committed copy, read from that copy only (never the live run)."""
     results = {}
@@ -903,6 +973,7 @@ def write_summary(args, scale, conds, notes, jobs, argv_list, wall) -> dict:
         "conditions": cond_out,
         "comparisons": comparisons,
         "forecast_validation": forecast,
+        "buffer_why": buffer_why(results, jobs, conds),
         "command": " ".join(["python", "benchmarks/study.py"] + [a for a in argv_list if not a.startswith("--produced_by")]),
         "regenerate": regenerate_command(args),
         "produced_by": args.produced_by,
@@ -1253,8 +1324,43 @@ def format_markdown(summary: dict) -> str:
                 "[" + ", ".join("–" if v is None else f"{v:.2f}" for v in row) + "]" for row in r["success_matrix"]
             )
             lines.append(f"* **{name}**, order {r['order']}, seed {r['seed']}{wall}: {rows}")
+    lines += format_why(summary.get("buffer_why") or [])
     lines += ["", "## Reading", "", "(written by hand in reading.md, from the numbers above)", ""]
     return "\n".join(lines)
+
+
+def format_why(rows: list[dict]) -> list[str]:
+    """The page's "why" section: per AnchorER run and boundary, what its buffer held against RandER's and
+    each old task's forgetting under both (``buffer_why``)."""
+    if not rows:
+        return []
+
+    def counts(d: dict | None) -> str:
+        return ", ".join(f"{t} {c}" for t, c in sorted((d or {}).items())) or "none"
+
+    lines = [
+        "",
+        "## What the buffers held, and each pair's forgetting",
+        "",
+        "Per AnchorER run and task boundary n (the new task): the buffer's size, its anchors by the task they "
+        "came from (mean anchor score), the frames of RandER's buffer (same run key, common random numbers) "
+        "they displaced, by task, and for each old task i its forgetting Δ(i, n) = c[i, n−1] − c[i, n] under "
+        "AnchorER and under RandER (lower is better; the last column AnchorER − RandER).",
+        "",
+        "| run | n: new task | buffer | anchors (mean score) | displaced from RandER's | old task: Δ AnchorER / Δ RandER (diff) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        score = "" if r.get("anchor_score_mean") is None else f" ({r['anchor_score_mean']:.3g})"
+        pairs = "; ".join(
+            f"{p['old']}: {p['delta']:+.2f} / {p['delta_baseline']:+.2f} ({p['a_minus_b']:+.2f})" for p in r["pairs"]
+        )
+        lines.append(
+            f"| {r['condition']} vs {r['baseline']}, order {r['order']}, seed {r['seed']} | {r['boundary']}: "
+            f"{r['new_task']} | {r['buffer_frames']} | {counts(r['anchors'])}{score} | "
+            f"{r['displaced']} ({counts(r.get('displaced_from'))}) | {pairs} |"
+        )
+    return lines
 
 
 def format_summary(summary: dict) -> str:

@@ -324,3 +324,31 @@ def test_scrub_paths_rewrites_every_machine_path(jobs_mod, tmp_path):
     assert out["n"] == 3 and out["frac"] == data["frac"]
     assert not jobs_mod.absolute_paths(out) and jobs_mod.absolute_paths(data)
     assert np.isfinite(jobs_mod.run_wall_seconds(None) or 0.0)
+
+
+def test_buffer_composition_counts_anchors_and_what_they_displaced(study):
+    """The page's "why" rows: anchors by their task of origin, RandER frames displaced by task."""
+    order = ["push_left", "push_right", "push_far"]
+    anchor = {
+        "indices": [10, 11, 40, 41, 42],
+        "reasons": ["anchor", "anchor", "random", "random", "anchor"],
+        "scores": [0.5, 1.5, None, None, 1.0],
+        "task_ids": [0, 0, 1, 1, 1],
+        "meta": {"displaced_rander_indices": [12, 43, 44]},
+    }
+    rander = {"indices": [12, 40, 41, 43, 44], "task_ids": [0, 1, 1, 1, 1]}
+    comp = study.buffer_composition(anchor, order, rander)
+    assert comp["buffer_frames"] == 5
+    assert comp["anchors"] == {"push_left": 2, "push_right": 1}
+    assert comp["anchor_score_mean"] == pytest.approx(1.0)
+    assert comp["displaced"] == 3 and comp["displaced_from"] == {"push_left": 1, "push_right": 2}
+    # without RandER's manifest only the count is known; a buffer without anchors has none
+    assert "displaced_from" not in study.buffer_composition(anchor, order)
+    plain = study.buffer_composition({"indices": [1], "reasons": ["random"], "task_ids": [0]}, order)
+    assert plain["anchors"] == {} and plain["anchor_score_mean"] is None and plain["displaced"] == 0
+    lines = study.format_why(
+        [{"condition": "anchor20@0.01", "baseline": "random@0.01", "order": 0, "seed": 1000, "boundary": 1,
+          "new_task": "push_right", **comp,
+          "pairs": [{"old": "push_left", "delta": 0.1, "delta_baseline": 0.3, "a_minus_b": -0.2}]}]
+    )
+    assert any("push_left: +0.10 / +0.30 (-0.20)" in line and "push_left 1, push_right 2" in line for line in lines)
