@@ -974,7 +974,15 @@ def write_summary(args, scale, conds, notes, jobs, argv_list, wall) -> dict:
         "comparisons": comparisons,
         "forecast_validation": forecast,
         "buffer_why": buffer_why(results, jobs, conds),
-        "command": " ".join(["python", "benchmarks/study.py"] + [a for a in argv_list if not a.startswith("--produced_by")]),
+        # the command that trains (and resumes) the queue, also when this page was rebuilt by --summarize_only
+        "command": " ".join(
+            ["python", "benchmarks/study.py"]
+            + [
+                a
+                for a in argv_list
+                if not a.startswith("--produced_by") and a not in ("--summarize_only", "--export_only")
+            ]
+        ),
         "regenerate": regenerate_command(args),
         "produced_by": args.produced_by,
         "machine": f"{_cpu_model()}, {os.cpu_count()} cores, {platform.system()} {platform.machine()}, "
