@@ -517,7 +517,7 @@ def format_matrix(c: np.ndarray, tasks: Sequence[str], width: int = 18) -> str:
 # --------------------------------------------------------------------------------------------------------
 # sharing a first task between runs
 # --------------------------------------------------------------------------------------------------------
-def clone_first_task(base: Path, out: Path, steps: int) -> bool:
+def clone_first_task(base: Path, out: Path, steps: int, tasks: list[str] | None = None) -> bool:
     """Start ``out`` from ``base``'s finished first task, as a crashed-and-resumed run would.
 
     Exact, not an approximation: task 0 never replays (its buffer is empty whatever the sampler), every
@@ -527,6 +527,12 @@ def clone_first_task(base: Path, out: Path, steps: int) -> bool:
     checkpoint (with its ``last`` and ``task_00_<task>`` links), task 0's folder and ``continual/state.json``
     trimmed to task 0; run the trainer on ``out`` with ``--resume=true`` and its own flags. Returns False
     (and copies nothing) when ``out`` exists or ``base`` has no finished and evaluated task 0.
+
+    ``tasks``: ``out``'s own task order (the task strings), for a base of *another order with the same
+    first task* and the same seed. Task 0's training and evaluation are the same there (its frames, seed,
+    conditioning and evaluation do not depend on the later tasks: two such runs trained independently on
+    fetch_goals gave task-0 weights with the same sha256), so only the state's task list changes. Returns
+    False when the first tasks differ.
     """
     ckpt = base / "checkpoints" / f"{steps:06d}"
     state_path = base / "continual" / "state.json"
@@ -535,6 +541,10 @@ def clone_first_task(base: Path, out: Path, steps: int) -> bool:
     state = json.loads(state_path.read_text())
     if not (state["trained"][0] and state["evaluated"][0]):
         return False
+    if tasks is not None:
+        if not tasks or list(tasks)[0] != state["tasks"][0] or len(tasks) != len(state["tasks"]):
+            return False
+        state["tasks"] = list(tasks)
     n = len(state["tasks"])
     state.update(
         trained=[True] + [False] * (n - 1),

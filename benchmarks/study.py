@@ -523,7 +523,7 @@ def export_finished(jobs: dict, args, tag: str, log_dir: Path, *, only: Job | No
     return done
 
 
-def make_prepare(jobs: dict, steps: int, log_dir: Path | None = None):
+def make_prepare(jobs: dict, steps: int, log_dir: Path | None = None, desc_of: dict[str, str] | None = None):
     """``prepare(job)`` for :func:`jobs.run_jobs`, and the set it records failed runs in.
 
     A run whose first task another run of the same (order, seed) has trained starts from a copy of it
@@ -532,6 +532,11 @@ def make_prepare(jobs: dict, steps: int, log_dir: Path | None = None):
     the base is still to be trained here, the run waits. Where the base exists only as a committed copy
     (trained on another machine: no checkpoint here), or failed, the clone is impossible and the run
     trains task 0 itself; that is said in the study's output and in the run's log.
+
+    With ``desc_of`` (task name -> task string), a run may also start from a live run of *another order
+    with the same first task* and the same seed (:func:`clone_first_task` with ``tasks``): the sequential
+    base of such an order trains only tasks 1 and 2 when another order's finished task 0 is here (it never
+    waits for one).
     """
     peers: dict[tuple[int, int], list[dict]] = {}
     for key in sorted(jobs, key=lambda k: (k[0] != "none",)):  # sequential fine-tuning first: the base
@@ -550,17 +555,40 @@ def make_prepare(jobs: dict, steps: int, log_dir: Path | None = None):
             with open(log_dir / f"{job.name}.log", "a") as f:
                 f.write(f"[study] {text}\n")
 
+    meta_of = {meta["job"].name: meta for meta in jobs.values()}
+
+    def from_other_order(job: Job) -> bool:
+        """Clone task 0 from a live run of another order with the same first task and seed."""
+        if desc_of is None:
+            return False
+        me = meta_of[job.name]
+        tasks = [desc_of[t] for t in me["order_tasks"]]
+        for meta in jobs.values():
+            if (
+                meta["sampler"] != "joint"
+                and meta["seed"] == me["seed"]
+                and meta["order"] != me["order"]
+                and meta["order_tasks"][0] == me["order_tasks"][0]
+                and clone_first_task(meta["job"].out_dir, job.out_dir, steps, tasks=tasks)
+            ):
+                say(job, f"starts from {meta['job'].name}'s task 0 (order {meta['order']}, same first task)")
+                return True
+        return False
+
     def prepare(job: Job) -> bool:
         group = group_of.get(job.name)
         if not group or job.out_dir.exists():
             return True
         base = group[0]
         if base["job"] is job:
+            from_other_order(job)  # or train task 0 itself: a base never waits
             return True
         for meta in group:
             if meta["job"] is not job and clone_first_task(meta["job"].out_dir, job.out_dir, steps):
                 say(job, f"starts from {meta['job'].name}'s task 0")
                 return True
+        if from_other_order(job):
+            return True
         bjob = base["job"]
         if bjob.name in failed:
             say(job, f"trains task 0 itself: {bjob.name}, whose task 0 it would copy, failed")
@@ -611,7 +639,7 @@ def main(argv=None) -> int:
         print(f"[study] exported {len(names)} finished runs to {args.commit_dir}", flush=True)
     elif not args.summarize_only:
         export_finished(jobs, args, tag, log_dir)  # runs finished before a restart: committed first
-        prepare, failed = make_prepare(jobs, scale["steps"], log_dir)
+        prepare, failed = make_prepare(jobs, scale["steps"], log_dir, desc_of=desc_of)
         meta_of = {m["job"].name: m for m in jobs.values()}
 
         def on_finish(job: Job, code: int) -> None:

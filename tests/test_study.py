@@ -352,3 +352,39 @@ def test_buffer_composition_counts_anchors_and_what_they_displaced(study):
           "pairs": [{"old": "push_left", "delta": 0.1, "delta_baseline": 0.3, "a_minus_b": -0.2}]}]
     )
     assert any("push_left: +0.10 / +0.30 (-0.20)" in line and "push_left 1, push_right 2" in line for line in lines)
+
+
+def test_task0_is_shared_across_orders_with_the_same_first_task(study, jobs_mod, tmp_path):
+    """Orders 0 and 1 both start with push_left: order 1's base starts from order 0's live task 0, with
+    its own task list, instead of training it again; a different first task is never cloned."""
+    argv = ["--study", "ablation", "--only", "random@0.01,anchor20@0.01", "--orders=all", "--seeds=1"]
+    args = study.parse_args([*argv, "--runs", str(tmp_path / "runs"), "--commit_dir", str(tmp_path / "c")])
+    scale = dict(study.SCALES[args.scale])
+    conds, _ = study.conditions(args.study, args.joint)
+    conds = {k: v for k, v in conds.items() if k in args.only.split(",")}
+    jobs = study.build_jobs(args, scale, TASKS, {t: t for t in TASKS}, conds, tmp_path / "runs", "tag")
+    for (cond, k, seed), meta in jobs.items():
+        fake_run(meta["job"].out_dir, meta["order_tasks"], cond, k, seed)
+    base1, other1 = jobs[("random@0.01", 1, 1000)], jobs[("anchor20@0.01", 1, 1000)]
+    assert base1["order_tasks"][0] == jobs[("random@0.01", 0, 1000)]["order_tasks"][0]
+    assert base1["order_tasks"] != jobs[("random@0.01", 0, 1000)]["order_tasks"]
+    for meta in (base1, other1):
+        shutil.rmtree(meta["job"].out_dir)
+    # without the task strings the base of order 1 trains task 0 itself (as before)
+    prepare, _ = study.make_prepare(jobs, 3000, tmp_path / "logs")
+    assert prepare(base1["job"]) is True and not base1["job"].out_dir.exists()
+    prepare, _ = study.make_prepare(jobs, 3000, tmp_path / "logs", desc_of={t: t for t in TASKS})
+    assert prepare(base1["job"]) is True
+    state = json.loads((base1["job"].out_dir / "continual" / "state.json").read_text())
+    assert state["tasks"] == base1["order_tasks"]  # its own order, not order 0's
+    assert state["trained"] == [True, False, False] and state["global_step"] == 3000
+    assert (base1["job"].out_dir / "checkpoints" / "003000").is_dir()
+    assert "same first task" in (tmp_path / "logs" / f"{base1['job'].name}.log").read_text()
+    # the other condition of order 1 starts from its own order's base now
+    assert prepare(other1["job"]) is True
+    assert json.loads((other1["job"].out_dir / "continual" / "state.json").read_text())["tasks"] == other1["order_tasks"]
+    # a different first task (or length) is refused, and nothing is copied
+    src = jobs[("random@0.01", 0, 1000)]["job"].out_dir
+    assert not jobs_mod.clone_first_task(src, tmp_path / "x", 3000, tasks=["push_far", "push_left", "push_right"])
+    assert not jobs_mod.clone_first_task(src, tmp_path / "y", 3000, tasks=["push_left", "push_far"])
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
