@@ -639,7 +639,10 @@ def main(argv=None) -> int:
         print(f"[study] exported {len(names)} finished runs to {args.commit_dir}", flush=True)
     elif not args.summarize_only:
         export_finished(jobs, args, tag, log_dir)  # runs finished before a restart: committed first
-        prepare, failed = make_prepare(jobs, scale["steps"], log_dir, desc_of=desc_of)
+        # task 0 shared across orders: measured identical with language conditioning (task-0 weights of
+        # orders 0 and 1 trained independently had one sha256); not checked for the one-hot vocabulary
+        share = desc_of if args.conditioning == "language" else None
+        prepare, failed = make_prepare(jobs, scale["steps"], log_dir, desc_of=share)
         meta_of = {m["job"].name: m for m in jobs.values()}
 
         def on_finish(job: Job, code: int) -> None:
