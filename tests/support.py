@@ -95,6 +95,22 @@ TINY_ACT = [
 FETCH_SHORT = ["push_left", "push_right", "push_far"]
 
 
+def tiny_base_flags(
+    dataset: tuple[str, Path], *, tasks: list[str] | None = None, eval_enable: bool = False
+) -> list[str]:
+    """The dataset, the tiny policy, the tasks (default the first two of ``TINY_TASKS``) and evaluation:
+    what every tiny run's flags start with (:func:`tiny_run_flags` and the tests' own variants add the rest)."""
+    repo_id, root = dataset
+    tasks = list(TINY_TASKS[:2] if tasks is None else tasks)
+    return [
+        f"--dataset.repo_id={repo_id}",
+        f"--dataset.root={root}",
+        *TINY_POLICY,
+        f"--continual.tasks=[{','.join(tasks)}]",
+        f"--continual.eval.enable={'true' if eval_enable else 'false'}",
+    ]
+
+
 def tiny_run_flags(
     dataset: tuple[str, Path],
     out: Path,
@@ -108,14 +124,8 @@ def tiny_run_flags(
     extra: list[str] | tuple[str, ...] = (),
 ) -> list[str]:
     """The flags of a tiny continual run on a tiny dataset: the one place they are spelled out."""
-    repo_id, root = dataset
-    tasks = list(TINY_TASKS[:2] if tasks is None else tasks)
     return [
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        *TINY_POLICY,
-        f"--continual.tasks=[{','.join(tasks)}]",
-        f"--continual.eval.enable={'true' if eval_enable else 'false'}",
+        *tiny_base_flags(dataset, tasks=tasks, eval_enable=eval_enable),
         f"--continual.sampler={sampler}",
         f"--continual.steps_per_task={steps}",
         f"--batch_size={batch_size}",
@@ -676,13 +686,8 @@ def anchor_tiny_run_flags(dataset: tuple[str, Path], sampler: str = "anchor") ->
     """The flags (no ``--output_dir``) of the tiny two-task AnchorER run on ``tiny_dataset`` that the
     forecast, concentration and own-loop tests read: evaluation off, the independent-concentration
     mining pass on (its ``independent_mining.json`` and ``buffer_stats.json``), 4 steps a task."""
-    repo_id, root = dataset
     return [
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        *TINY_POLICY,
-        f"--continual.tasks=[{TINY_TASKS[0]},{TINY_TASKS[1]}]",
-        "--continual.eval.enable=false",
+        *tiny_base_flags(dataset),
         f"--continual.sampler={sampler}",
         "--continual.steps_per_task=4",
         "--continual.buffer.budget=0.3",

@@ -18,13 +18,13 @@ from pathlib import Path
 import pytest
 from support import (
     TINY_ACT,
-    TINY_POLICY,
     TINY_TASKS,
     cli_env,
     parse_continual_config,
     read_json,
     run_cli,
     run_main,
+    tiny_base_flags,
 )
 
 from lerobot_anchors.errors import ContinualConfigError
@@ -41,13 +41,8 @@ parse = parse_continual_config
 
 
 def base_args(dataset, tmp_path, *extra: str) -> list[str]:
-    repo_id, root = dataset
     return [
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        *TINY_POLICY,
-        f"--continual.tasks=[{TINY_TASKS[0]},{TINY_TASKS[1]}]",
-        "--continual.eval.enable=false",
+        *tiny_base_flags(dataset),
         f"--output_dir={tmp_path / 'run'}",
         *extra,
     ]

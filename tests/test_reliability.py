@@ -19,7 +19,7 @@ from reliability_helpers import (
     outcome,
     run_train_forked,
 )
-from support import TINY_POLICY, TINY_TASKS, make_lowdim_dataset, run_cli, run_main
+from support import TINY_POLICY, make_lowdim_dataset, run_cli, run_main, tiny_base_flags
 
 from lerobot_anchors.errors import ContinualConfigError, DataError, NonFiniteError, RunStateError
 from lerobot_anchors.train.state import (
@@ -46,13 +46,8 @@ def parse(args: list[str]):
 
 
 def args_for(dataset, out: Path, *extra: str) -> list[str]:
-    repo_id, root = dataset
     return [
-        f"--dataset.repo_id={repo_id}",
-        f"--dataset.root={root}",
-        *TINY_POLICY,
-        f"--continual.tasks=[{TINY_TASKS[0]},{TINY_TASKS[1]}]",
-        "--continual.eval.enable=false",
+        *tiny_base_flags(dataset),
         "--continual.sampler=random",
         "--continual.steps_per_task=4",
         f"--output_dir={out}",
